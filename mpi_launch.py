@@ -1,0 +1,82 @@
+"""Starting the MPI job: decide whether this process is a rank or the launcher, and launch.
+
+`python train.py ...` and `mpirun python train.py ...` (one rank) both re-run the same
+command under `mpiexec -n N`, so the user never has to know how many ranks to ask for;
+`mpirun -np K python train.py ...` with K >= 2 uses the K ranks it was given.
+"""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+
+# Variables an MPI launcher sets in each rank's environment (MPICH/Hydra, Open MPI, PMIx, Slurm).
+_WORLD_SIZE_VARIABLES = ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE")
+_LAUNCHER_VARIABLE_PREFIXES = ("PMI_", "PMIX_", "OMPI_", "MPI_LOCAL", "HYDRA_", "HYDI_")
+
+
+class LaunchError(RuntimeError):
+    """MPI cannot be started; the message says what to install or set."""
+
+
+def launcher_world_size():
+    """The number of ranks an MPI launcher started this process among, or 0 outside MPI."""
+    for name in _WORLD_SIZE_VARIABLES:
+        value = os.environ.get(name)
+        if value and value.isdigit():
+            return int(value)
+    return 0
+
+
+def needs_launch():
+    """True when this process must start the MPI job itself rather than take part in one."""
+    return launcher_world_size() <= 1
+
+
+def find_mpiexec():
+    """The mpiexec beside the running python (the mpich wheel puts it there), else on PATH."""
+    beside_python = os.path.join(os.path.dirname(sys.executable), "mpiexec")
+    if os.access(beside_python, os.X_OK):
+        return beside_python
+    for name in ("mpiexec", "mpirun"):
+        found = shutil.which(name)
+        if found:
+            return found
+    raise LaunchError(
+        "no mpiexec found beside %s or on PATH: run `pip install -r requirements.txt` "
+        "(the mpich wheel provides it)" % sys.executable)
+
+
+def rank_environment():
+    """This process's environment minus an outer launcher's variables, plus one BLAS thread."""
+    env = {key: value for key, value in os.environ.items()
+           if not key.startswith(_LAUNCHER_VARIABLE_PREFIXES)}
+    # Ranks already fill the cores; a multi-threaded BLAS in each would oversubscribe them.
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(name, "1")
+    return env
+
+
+def run_under_mpiexec(num_ranks, command):
+    """Run `command` as `num_ranks` MPI ranks and return its exit status.
+
+    The child runs in its own session so a terminal's Ctrl-C reaches mpiexec once, through
+    us; mpiexec forwards SIGINT and SIGTERM to every rank, where the master saves and stops.
+    """
+    argv = [find_mpiexec(), "-n", str(num_ranks)] + list(command)
+    child = subprocess.Popen(argv, env=rank_environment(), start_new_session=True)
+
+    def forward(signum, _frame):
+        child.send_signal(signum)
+
+    previous = {signum: signal.signal(signum, forward) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while True:
+            try:
+                return child.wait()
+            except InterruptedError:
+                continue
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)

@@ -1,0 +1,111 @@
+"""What the master (rank 0) and the workers say to each other, and waiting without burning a core.
+
+Every rank keeps an identical replica of the optimizer (see train.Evolution), so candidates
+never travel: a Job names a candidate by index, a Result returns its fitness and step count,
+and a Conclude carries the generation's fitness vector so each replica applies the same update.
+The bytes a worker receives per generation are O(popsize), whatever the number of parameters.
+
+MPI's blocking waits spin at 100% CPU; with more ranks than cores that steals time from the
+ranks doing rollouts, so every wait here polls with a short sleep instead.
+"""
+
+import pickle
+import time
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import numpy as np
+
+MASTER_RANK = 0
+POLL_SLEEP_S = 0.001
+
+
+@dataclass
+class Start:
+    """Master to worker, once: the run's settings and the replicated state to begin from."""
+    settings: Any
+    evolution: Any
+
+
+@dataclass
+class Job:
+    """Evaluate candidate `index` of `generation` (or the distribution mean if `evaluation`)."""
+    generation: int
+    index: int
+    seed: int
+    num_episode: int
+    evaluation: bool
+    max_len: int
+
+
+@dataclass
+class Result:
+    generation: int
+    index: int
+    evaluation: bool
+    episode_rewards: np.ndarray
+    steps: int
+
+
+@dataclass
+class Conclude:
+    """End of a generation: every replica applies the same update. `mean_digest` checks the replicas agree."""
+    generation: int
+    fitness: np.ndarray
+    eval_score: Optional[float]
+    mean_digest: str
+    episode_cap: int
+
+
+@dataclass
+class Stop:
+    reason: str
+
+
+class Channel:
+    """Point-to-point messages over a communicator, polled with sleeps rather than spinning."""
+
+    def __init__(self, comm):
+        from mpi4py import MPI  # only ranks load MPI; the launcher process must not initialise it
+
+        self._any_source, self._any_tag = MPI.ANY_SOURCE, MPI.ANY_TAG
+        self.comm = comm
+        self.rank = comm.Get_rank()
+        self.size = comm.Get_size()
+        self._status = MPI.Status()
+        self._unfinished_sends = []
+        self.bytes_sent = 0
+        self.bytes_received = 0
+
+    def send(self, message, destination):
+        # Pickled here once so the bytes on the wire can be counted.
+        payload = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        self.bytes_sent += len(payload)
+        self._unfinished_sends.append(self.comm.isend(payload, dest=destination))
+        self._unfinished_sends = [request for request in self._unfinished_sends if not request.Test()]
+
+    def poll(self, source=None):
+        """(source rank, message) if one has arrived (from `source`, or anyone), else None."""
+        source = self._any_source if source is None else source
+        matched = self.comm.improbe(source=source, tag=self._any_tag, status=self._status)
+        if matched is None:
+            return None
+        sender = self._status.Get_source()
+        payload = matched.recv()
+        self.bytes_received += len(payload)
+        return sender, pickle.loads(payload)
+
+    def receive(self, source=None):
+        """Wait for the next message, sleeping between looks."""
+        while True:
+            arrived = self.poll(source)
+            if arrived is not None:
+                return arrived
+            time.sleep(POLL_SLEEP_S)
+
+    def flush(self):
+        """Wait until every message sent has left this rank."""
+        while self._unfinished_sends:
+            self._unfinished_sends = [request for request in self._unfinished_sends if not request.Test()]
+            if self._unfinished_sends:
+                time.sleep(POLL_SLEEP_S)

@@ -1,0 +1,95 @@
+"""The files a training run keeps in log/, and writing them so that a kill never tears one.
+
+Names follow estool: `{game}.{optimizer}.{num_episode}.{popsize}` plus
+  .json       current distribution mean (the policy being trained)
+  .best.json  best evaluated parameters and their score
+  .hist.json  one row per generation
+  .log.json   one row per evaluation of the mean
+  .state.pkl  checkpoint for --resume (optimizer state and the rows above)
+log/README.md describes every field.
+"""
+
+import json
+import math
+import os
+import pickle
+import tempfile
+
+SUFFIXES = {
+    "current": ".json",
+    "best": ".best.json",
+    "history": ".hist.json",
+    "evaluations": ".log.json",
+    "checkpoint": ".state.pkl",
+}
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint cannot be used; the message says what to do."""
+
+
+def run_name(game, optimizer, num_episode, popsize):
+    return "%s.%s.%d.%d" % (game, optimizer, num_episode, popsize)
+
+
+def run_paths(log_dir, name):
+    """Every file of the run `name` in `log_dir`, by role."""
+    return {role: os.path.join(log_dir, name + suffix) for role, suffix in SUFFIXES.items()}
+
+
+def write_atomically(path, data):
+    """Write bytes to `path` via a synced temporary file and a rename: readers see old or new, never half."""
+    directory = os.path.dirname(path) or "."
+    os.makedirs(directory, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        os.chmod(temporary, 0o666 & ~_current_umask())  # mkstemp's 0600 would hide logs from other users
+        with os.fdopen(handle, "wb") as stream:
+            stream.write(data)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+        raise
+
+
+def _current_umask():
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def json_safe(value):
+    """`value` with numpy scalars and arrays made plain, and non-finite floats as None (strict JSON)."""
+    if isinstance(value, dict):
+        return {str(key): json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(item) for item in value]
+    if hasattr(value, "tolist"):
+        return json_safe(value.tolist())
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    return value
+
+
+def write_json(path, document):
+    text = json.dumps(json_safe(document), allow_nan=False, separators=(",", ":"))
+    write_atomically(path, text.encode("utf-8"))
+
+
+def write_checkpoint(path, checkpoint):
+    write_atomically(path, pickle.dumps(checkpoint, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def read_checkpoint(path):
+    """The checkpoint saved at `path`; CheckpointError if it is missing or unreadable."""
+    if not os.path.exists(path):
+        raise CheckpointError("no checkpoint at %s to resume: start the run without --resume" % path)
+    try:
+        with open(path, "rb") as stream:
+            return pickle.load(stream)
+    except Exception as error:  # a foreign or damaged file: say so instead of a traceback
+        raise CheckpointError("cannot read checkpoint %s (%s): start over with --fresh"
+                              % (path, type(error).__name__)) from None

@@ -1,0 +1,26 @@
+"""A gymnasium env that raises after a few steps, to test how the trainer reports a failing environment.
+
+`python train.py tests.broken_env:BrokenAfterSteps-v0` imports this module, which registers the id.
+"""
+
+import gymnasium
+import numpy as np
+
+
+class BrokenAfterSteps(gymnasium.Env):
+    observation_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.steps = 0
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        self.steps += 1
+        if self.steps > 3:
+            raise RuntimeError("simulated physics failure")
+        return np.zeros(2, np.float32), 0.0, False, False, {}
+
+
+gymnasium.register(id="BrokenAfterSteps-v0", entry_point=BrokenAfterSteps, max_episode_steps=100)

@@ -1,0 +1,145 @@
+"""train.py end to end: real mpiexec ranks, real environments, small sizes."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
+GAME = "cartpole_swingup"
+QUICK = ["-e", "1", "--eval_steps", "2", "--eval_episodes", "2", "--sigma_init", "0.5"]
+VARYING_COLUMNS = {"elapsed_s", "steps_per_s"}  # wall-clock figures differ from run to run
+
+
+def run_train(args, log_dir, launcher=(), timeout=240, expect_status=0):
+    command = list(launcher) + [sys.executable, os.path.join(ROOT, "train.py")] + list(args) + ["--log_dir", str(log_dir)]
+    completed = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    if expect_status is not None:
+        assert completed.returncode == expect_status, completed.stdout + completed.stderr
+    return completed
+
+
+def load(log_dir, name, suffix):
+    with open(os.path.join(log_dir, name + suffix)) as stream:
+        return json.load(stream)
+
+
+def comparable(history):
+    columns = history["columns"]
+    return [[value for column, value in zip(columns, row) if column not in VARYING_COLUMNS]
+            for row in history["rows"]]
+
+
+def test_short_run_writes_all_four_files(tmp_path):
+    completed = run_train([GAME, "-o", "cma", "-n", "2", "-t", "4", "--generations", "4"] + QUICK, tmp_path)
+    name = "%s.cma.1.8" % GAME
+    current = load(tmp_path, name, ".json")
+    best = load(tmp_path, name, ".best.json")
+    history = load(tmp_path, name, ".hist.json")
+    evaluations = load(tmp_path, name, ".log.json")
+    assert len(current["params"]) == 71 == current["meta"]["param_count"]
+    assert len(best["params"]) == 71 and isinstance(best["score"], float)
+    assert [row[0] for row in history["rows"]] == [0, 1, 2, 3]
+    assert "fitness_mean" in history["columns"] and "sigma" in history["columns"]
+    assert [row[0] for row in evaluations["rows"]] == [1, 3]
+    assert best["score"] == max(row[evaluations["columns"].index("eval_score")] for row in evaluations["rows"])
+    # One line per generation on the master only, and no pybullet/worker noise in it.
+    generation_lines = [line for line in completed.stdout.splitlines() if line.startswith("gen ")]
+    assert len(generation_lines) == 4
+    assert "argv[0]" not in completed.stdout
+    assert not [name for name in os.listdir(tmp_path) if name.startswith(".tmp-")]
+
+
+def test_history_does_not_depend_on_the_layout(tmp_path):
+    histories = []
+    layouts = [(["-n", "1", "-t", "8"], ()), (["-n", "2", "-t", "4"], ()), (["-n", "4", "-t", "2"], (MPIEXEC, "-n", "3"))]
+    for index, (layout, launcher) in enumerate(layouts):
+        log_dir = tmp_path / str(index)
+        run_train([GAME, "-o", "openes", "--generations", "3", "-s", "7"] + layout + QUICK, log_dir, launcher)
+        histories.append(comparable(load(log_dir, "%s.openes.1.8" % GAME, ".hist.json")))
+    assert histories[0] == histories[1] == histories[2]
+    assert len(histories[0]) == 3
+
+
+def test_resumed_history_equals_the_uninterrupted_one(tmp_path):
+    common = [GAME, "-o", "cma", "-n", "2", "-t", "4", "-s", "3"] + QUICK
+    run_train(common + ["--generations", "5"], tmp_path / "straight")
+    run_train(common + ["--generations", "2"], tmp_path / "resumed")
+    refused = run_train(common + ["--generations", "5"], tmp_path / "resumed", expect_status=2)
+    assert "--resume" in refused.stderr and "Traceback" not in refused.stderr
+    run_train(common + ["--generations", "5", "--resume"], tmp_path / "resumed")
+    name = "%s.cma.1.8" % GAME
+    straight = load(tmp_path / "straight", name, ".hist.json")
+    resumed = load(tmp_path / "resumed", name, ".hist.json")
+    assert comparable(straight) == comparable(resumed)
+    assert load(tmp_path / "straight", name, ".json")["params"] == load(tmp_path / "resumed", name, ".json")["params"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["no_such_game"], "unknown game"),
+    ([GAME, "-n", "0"], "--num_worker"),
+    ([GAME, "--sigma_init", "-1"], "--sigma_init"),
+    ([GAME, "--resume"], "no checkpoint"),
+])
+def test_usage_errors_are_one_line_with_status_2(tmp_path, args, message):
+    completed = run_train(args, tmp_path, expect_status=2, timeout=60)
+    assert message in completed.stderr
+    assert "Traceback" not in completed.stderr
+    assert len(completed.stderr.strip().splitlines()) == 1
+
+
+def test_a_failing_environment_ends_the_job_quickly_with_its_seed(tmp_path):
+    started = time.monotonic()
+    completed = run_train(["tests.broken_env:BrokenAfterSteps-v0", "-n", "2", "-t", "2", "--generations", "50"],
+                          tmp_path, expect_status=None, timeout=60)
+    assert time.monotonic() - started < 30
+    assert completed.returncode != 0
+    assert "episode seed" in completed.stderr and "rank" in completed.stderr
+    assert "BrokenAfterSteps" in completed.stderr
+
+
+def test_a_killed_worker_ends_the_job_and_leaves_valid_files(tmp_path):
+    command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "2", "-t", "4", "--generations", "100000",
+               "--log_dir", str(tmp_path)] + QUICK
+    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    name = "%s.cma.1.8" % GAME
+    deadline = time.monotonic() + 60
+    while not os.path.exists(os.path.join(tmp_path, name + ".hist.json")) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    workers = subprocess.run(["pgrep", "-f", "train.py %s" % GAME], capture_output=True, text=True).stdout.split()
+    ranks = [int(pid) for pid in workers if int(pid) != process.pid]
+    assert ranks, "no rank processes found"
+    os.kill(max(ranks), signal.SIGKILL)
+    started = time.monotonic()
+    process.wait(timeout=30)
+    assert time.monotonic() - started < 30
+    assert process.returncode != 0
+    for suffix in (".json", ".best.json", ".hist.json", ".log.json"):
+        if os.path.exists(os.path.join(tmp_path, name + suffix)):
+            load(tmp_path, name, suffix)  # parses: nothing torn
+
+
+def test_sigint_saves_and_stops_cleanly(tmp_path):
+    command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "2", "-t", "4", "--log_dir", str(tmp_path)] + QUICK
+    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    name = "%s.cma.1.8" % GAME
+    deadline = time.monotonic() + 60
+    while not os.path.exists(os.path.join(tmp_path, name + ".hist.json")) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=30)
+    assert process.returncode == 0, stdout + stderr
+    assert "interrupted" in stdout and "--resume" in stdout
+    history = load(tmp_path, name, ".hist.json")
+    completed_generations = len(history["rows"])
+    assert completed_generations >= 1
+    resumed = run_train([GAME, "-n", "2", "-t", "4", "--resume", "--generations", str(completed_generations + 1)]
+                        + QUICK, tmp_path)
+    assert "resuming" in resumed.stdout
+    assert len(load(tmp_path, name, ".hist.json")["rows"]) == completed_generations + 1

@@ -1,0 +1,633 @@
+"""Train a feed-forward policy with an evolution strategy, on one machine or many, over MPI.
+
+    python train.py bullet_racecar -o cma -n 8 -t 4            # starts 8 workers + 1 master itself
+    mpirun -np 9 python train.py bullet_racecar -o cma -n 8 -t 4
+
+Rank 0 (the master) runs the generation loop below and owns every file in log/; the other
+ranks roll out candidates. Every rank holds the same replica of the optimizer (Evolution),
+so a candidate is named by its index and rebuilt where it is evaluated; only fitness and
+step counts come back, and each generation ends with the fitness vector sent to all.
+
+Episode seeds come from (run seed, generation, job, episode), never from the rank, so a run
+is the same whatever the layout.
+"""
+
+import os
+
+# Ranks fill the cores already; one BLAS thread each (set before numpy loads).
+for _blas_threads_variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_blas_threads_variable, "1")
+
+import argparse
+import collections
+import dataclasses
+import hashlib
+import math
+import platform
+import signal
+import sys
+import time
+import traceback
+from typing import Optional
+
+import numpy as np
+
+import config
+import es
+import mpi_launch
+import mpi_protocol
+import run_files
+
+OPTIMIZERS = ("cma", "pepg", "ses", "openes", "ga")
+TRAIN_STREAM, EVAL_STREAM = 0, 1
+JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
+
+
+class UsageError(Exception):
+    """A mistake on the command line; reported in one line with exit status 2."""
+
+
+@dataclasses.dataclass
+class Settings:
+    """Everything a run is configured by. Defaults follow estool where it had the flag."""
+    game: str = dataclasses.field(metadata={"help": "a game from config.py or any gymnasium id"})
+    optimizer: str = dataclasses.field(default="cma", metadata={
+        "flags": ("-o", "--optimizer"), "choices": OPTIMIZERS, "help": "evolution strategy"})
+    num_worker: int = dataclasses.field(default=8, metadata={
+        "flags": ("-n", "--num_worker"), "help": "worker ranks to start (population = n x t)"})
+    num_worker_trial: int = dataclasses.field(default=4, metadata={
+        "flags": ("-t", "--num_worker_trial"), "help": "candidates per worker per generation"})
+    num_episode: int = dataclasses.field(default=1, metadata={
+        "flags": ("-e", "--num_episode"), "help": "episodes averaged into one fitness"})
+    eval_steps: int = dataclasses.field(default=25, metadata={
+        "help": "evaluate the distribution mean every this many generations"})
+    eval_episodes: int = dataclasses.field(default=32, metadata={
+        "help": "fresh-seed episodes per evaluation of the mean"})
+    antithetic: bool = dataclasses.field(default=False, metadata={
+        "help": "antithetic (mirrored) sampling for openes and pepg"})
+    cap_time: bool = dataclasses.field(default=False, metadata={
+        "help": "cap training episodes at twice the previous generation's mean length"})
+    retrain: bool = dataclasses.field(default=False, metadata={
+        "help": "return to the best evaluated parameters when an evaluation gets worse"})
+    seed_start: int = dataclasses.field(default=0, metadata={
+        "flags": ("-s", "--seed_start"), "help": "run seed: optimizer and every episode seed derive from it"})
+    sigma_init: float = dataclasses.field(default=0.1, metadata={"help": "initial search step size"})
+    sigma_decay: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "per-generation sigma decay (openes, pepg, ga); optimizer default if unset"})
+    weight_decay: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "L2 pull toward zero on the fitness; optimizer default if unset"})
+    common_seeds: bool = dataclasses.field(default=False, metadata={
+        "help": "every candidate of a generation plays the same episode seeds (common random numbers)"})
+    batch_mode: str = dataclasses.field(default="mean", metadata={
+        "choices": ("mean", "min"), "help": "how a candidate's episode rewards make one fitness"})
+    generations: Optional[int] = dataclasses.field(default=None, metadata={
+        "help": "stop after this many generations in all (a resumed run counts those it has)"})
+    target: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "stop when an evaluation of the mean reaches this score"})
+    time_limit: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "stop after this many seconds of this invocation"})
+    resume: bool = dataclasses.field(default=False, metadata={
+        "help": "continue the run saved in log_dir from its last completed generation"})
+    fresh: bool = dataclasses.field(default=False, metadata={
+        "help": "start over even if log_dir holds a checkpoint of this run"})
+    log_dir: str = dataclasses.field(default="log", metadata={"help": "where the run's files go"})
+
+    @property
+    def popsize(self):
+        return self.num_worker * self.num_worker_trial
+
+    @property
+    def run_name(self):
+        return run_files.run_name(self.game, self.optimizer, self.num_episode, self.popsize)
+
+
+STOP_SETTINGS = ("generations", "target", "time_limit", "log_dir")  # a resume takes these from its command
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="train.py", description="Train a policy with evolution strategies over MPI.")
+    for field in dataclasses.fields(Settings):
+        meta = dict(field.metadata)
+        flags = meta.pop("flags", None)
+        if field.type is bool:
+            parser.add_argument(*(flags or ("--" + field.name,)), dest=field.name, action="store_true",
+                                help=meta["help"])
+            continue
+        kind = {int: int, float: float, str: str}.get(field.type)
+        if kind is None:  # Optional[...]
+            kind = int if "int" in str(field.type) else float
+        if flags is None and field.default is dataclasses.MISSING:
+            parser.add_argument(field.name, type=kind, **meta)
+        else:
+            default = None if field.default is dataclasses.MISSING else field.default
+            parser.add_argument(*(flags or ("--" + field.name,)), dest=field.name, type=kind,
+                                default=default, **meta)
+    return parser
+
+
+def parse_settings(argv):
+    return Settings(**vars(build_parser().parse_args(argv)))
+
+
+def check_settings(settings):
+    """Catch nonsense before any rank starts; returns the game. Raises UsageError."""
+    positive = ("num_worker", "num_worker_trial", "num_episode", "eval_steps", "eval_episodes")
+    for name in positive:
+        if getattr(settings, name) < 1:
+            raise UsageError("--%s must be at least 1, got %d" % (name, getattr(settings, name)))
+    if settings.popsize < 2:
+        raise UsageError("the population n x t must be at least 2: raise -n or -t")
+    if not (settings.sigma_init > 0 and math.isfinite(settings.sigma_init)):
+        raise UsageError("--sigma_init must be a positive number, got %s" % settings.sigma_init)
+    if settings.sigma_decay is not None and not 0 < settings.sigma_decay <= 1:
+        raise UsageError("--sigma_decay must be in (0, 1], got %s" % settings.sigma_decay)
+    if settings.weight_decay is not None and not (0 <= settings.weight_decay < math.inf):
+        raise UsageError("--weight_decay must be zero or positive, got %s" % settings.weight_decay)
+    if settings.generations is not None and settings.generations < 1:
+        raise UsageError("--generations must be at least 1, got %d" % settings.generations)
+    if settings.time_limit is not None and not settings.time_limit > 0:
+        raise UsageError("--time_limit must be a positive number of seconds, got %s" % settings.time_limit)
+    if settings.target is not None and not math.isfinite(settings.target):
+        raise UsageError("--target must be a finite score")
+    if settings.resume and settings.fresh:
+        raise UsageError("--resume and --fresh contradict each other: pick one")
+    try:
+        game = config.get_game(settings.game)
+    except config.UnknownGameError as error:
+        raise UsageError(str(error)) from None
+    checkpoint = run_files.run_paths(settings.log_dir, settings.run_name)["checkpoint"]
+    if settings.resume and not os.path.exists(checkpoint):
+        raise UsageError("no checkpoint %s to resume: run without --resume to start it" % checkpoint)
+    if not settings.resume and not settings.fresh and os.path.exists(checkpoint):
+        raise UsageError("%s already holds this run: add --resume to continue it or --fresh to start over"
+                         % checkpoint)
+    return game
+
+
+def episode_job_seed(run_seed, stream, generation, index):
+    """The seed of one job's episodes, from the run seed and the job's place in the run only."""
+    words = np.random.SeedSequence([run_seed, stream, generation, index]).generate_state(2)
+    return int(words[0]) << 32 | int(words[1])
+
+
+def mean_digest(params):
+    return hashlib.blake2b(np.ascontiguousarray(params, dtype=np.float64).tobytes(), digest_size=8).hexdigest()
+
+
+class Evolution:
+    """The part of a run that every rank holds identically and advances in lockstep."""
+
+    def __init__(self, optimizer):
+        self.optimizer = optimizer
+        self.generation = 0  # generations completed
+        self.best_eval_score = None
+        self.best_eval_params = None
+        self.best_eval_generation = None
+        self.episode_cap = -1
+        self._solutions = None
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_solutions"] = None  # a checkpoint is taken between generations
+        return state
+
+    def candidates(self):
+        """This generation's population, asked of the optimizer once."""
+        if self._solutions is None:
+            self._solutions = self.optimizer.ask()
+        return self._solutions
+
+    def params_for(self, job):
+        return self.optimizer.current_param() if job.evaluation else self.candidates()[job.index]
+
+    def conclude(self, fitness, eval_score, episode_cap, retrain):
+        """Apply the generation's results; the same inputs give the same state on every rank."""
+        self.candidates()
+        evaluated_mean = np.array(self.optimizer.current_param(), dtype=np.float64)
+        self.optimizer.tell(np.asarray(fitness, dtype=np.float64))
+        if eval_score is not None:
+            if self.best_eval_score is None or eval_score > self.best_eval_score:
+                self.best_eval_score = eval_score
+                self.best_eval_params = evaluated_mean
+                self.best_eval_generation = self.generation
+            elif retrain:
+                self.optimizer.set_mu(self.best_eval_params)
+        self.episode_cap = episode_cap
+        self.generation += 1
+        self._solutions = None
+
+
+def new_evolution(settings, game):
+    num_params = game.param_count
+    options = {}
+    if settings.sigma_decay is not None:
+        options["sigma_decay"] = settings.sigma_decay
+    if settings.weight_decay is not None:
+        options["weight_decay"] = settings.weight_decay
+    if settings.antithetic:
+        options["antithetic"] = True
+    optimizer = es.make_optimizer(settings.optimizer, num_params, settings.popsize,
+                                  sigma_init=settings.sigma_init, seed=settings.seed_start, **options)
+    return Evolution(optimizer)
+
+
+# --------------------------------------------------------------------------- master
+
+
+def plan_jobs(settings, evolution):
+    """The jobs of the next generation: every candidate, then the mean's evaluation when due."""
+    generation = evolution.generation
+    jobs = []
+    for index in range(settings.popsize):
+        seed_index = 0 if settings.common_seeds else index
+        jobs.append(mpi_protocol.Job(generation, index,
+                                     episode_job_seed(settings.seed_start, TRAIN_STREAM, generation, seed_index),
+                                     settings.num_episode, False, evolution.episode_cap))
+    if generation % settings.eval_steps == settings.eval_steps - 1:
+        for episode in range(settings.eval_episodes):
+            jobs.append(mpi_protocol.Job(generation, episode,
+                                         episode_job_seed(settings.seed_start, EVAL_STREAM, generation, episode),
+                                         1, True, -1))
+    return jobs
+
+
+class JobDispatcher:
+    """Hands jobs to whichever worker is free, so one slow episode does not stall a generation."""
+
+    def __init__(self, channel, worker_ranks):
+        self.channel = channel
+        self.worker_ranks = list(worker_ranks)
+        self.waiting = collections.deque()
+        self.outstanding = {}
+        self.results = []
+        self.expected = 0
+
+    def start(self, jobs):
+        self.waiting = collections.deque(jobs)
+        self.results = []
+        self.expected = len(jobs)
+        self.outstanding = {rank: 0 for rank in self.worker_ranks}
+        for _ in range(JOBS_AHEAD_PER_WORKER):
+            for rank in self.worker_ranks:
+                self._give(rank)
+
+    def _give(self, rank):
+        if self.waiting:
+            self.channel.send(self.waiting.popleft(), rank)
+            self.outstanding[rank] += 1
+
+    def finish(self, interrupted):
+        """Every job's Result, or None if `interrupted()` turned true first."""
+        while len(self.results) < self.expected:
+            if interrupted():
+                return None
+            arrived = self.channel.poll()
+            if arrived is None:
+                time.sleep(mpi_protocol.POLL_SLEEP_S)
+                continue
+            rank, result = arrived
+            self.results.append(result)
+            self.outstanding[rank] -= 1
+            self._give(rank)
+        return self.results
+
+
+@dataclasses.dataclass
+class GenerationSummary:
+    generation: int
+    fitness: np.ndarray
+    steps: int
+    episode_cap: int
+    eval_rewards: Optional[np.ndarray]
+    duration_s: float
+
+
+def summarise(settings, evolution, results):
+    """Fitness per candidate and the evaluation from a generation's results."""
+    fitness = np.empty(settings.popsize)
+    train_steps = np.zeros(settings.popsize)
+    eval_rewards = []
+    for result in results:
+        if result.evaluation:
+            eval_rewards.append(result.episode_rewards[0])
+            continue
+        rewards = result.episode_rewards
+        fitness[result.index] = np.min(rewards) if settings.batch_mode == "min" else np.mean(rewards)
+        train_steps[result.index] = result.steps
+    mean_episode_steps = train_steps.sum() / (settings.popsize * settings.num_episode)
+    episode_cap = 2 * int(mean_episode_steps + 1.0) if settings.cap_time else -1
+    total_steps = int(sum(result.steps for result in results))
+    return fitness, total_steps, episode_cap, (np.array(eval_rewards) if eval_rewards else None)
+
+
+class RunRecord:
+    """The master's account of a run: rows for log/ and the checkpoint that restores it."""
+
+    HISTORY_COLUMNS = ("generation", "elapsed_s", "fitness_mean", "fitness_min", "fitness_max", "fitness_std",
+                       "sigma", "steps", "steps_per_s", "episode_cap", "eval_score", "best_eval_score")
+    EVALUATION_COLUMNS = ("generation", "elapsed_s", "eval_score", "eval_std", "eval_min", "eval_max",
+                          "episodes", "best_eval_score", "best_eval_generation")
+
+    def __init__(self, settings, game):
+        self.settings = settings
+        self.game = game
+        self.paths = run_files.run_paths(settings.log_dir, settings.run_name)
+        self.history_rows = []
+        self.evaluation_rows = []
+        self.elapsed_before_s = 0.0
+
+    def describe(self, evolution):
+        return {
+            "run": self.settings.run_name,
+            "game": dataclasses.asdict(self.game) if dataclasses.is_dataclass(self.game) else str(self.game),
+            "param_count": self.game.param_count,
+            "settings": dataclasses.asdict(self.settings),
+            "generations_completed": evolution.generation,
+            "versions": {"python": platform.python_version(), "numpy": np.__version__},
+            "written_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
+
+    def add(self, summary, evolution, elapsed_s):
+        fitness = summary.fitness
+        eval_score = None
+        if summary.eval_rewards is not None:
+            eval_score = float(np.mean(summary.eval_rewards))
+            self.evaluation_rows.append([
+                summary.generation, elapsed_s, eval_score, float(np.std(summary.eval_rewards)),
+                float(np.min(summary.eval_rewards)), float(np.max(summary.eval_rewards)),
+                len(summary.eval_rewards), evolution.best_eval_score, evolution.best_eval_generation])
+        self.history_rows.append([
+            summary.generation, elapsed_s, float(np.mean(fitness)), float(np.min(fitness)),
+            float(np.max(fitness)), float(np.std(fitness)), float(evolution.optimizer.rms_stdev()),
+            summary.steps, summary.steps / max(summary.duration_s, 1e-9), summary.episode_cap,
+            eval_score, evolution.best_eval_score])
+
+    def save(self, evolution, elapsed_s):
+        """Checkpoint first: it alone restores a run, and every JSON can be rebuilt from it."""
+        run_files.write_checkpoint(self.paths["checkpoint"], {
+            "settings": self.settings, "evolution": evolution, "history_rows": self.history_rows,
+            "evaluation_rows": self.evaluation_rows, "elapsed_s": elapsed_s})
+        meta = self.describe(evolution)
+        run_files.write_json(self.paths["current"], {
+            "meta": meta, "params": evolution.optimizer.current_param(), "generation": evolution.generation,
+            "note": "params is the distribution mean after generation %d" % (evolution.generation - 1)})
+        if evolution.best_eval_params is not None:
+            run_files.write_json(self.paths["best"], {
+                "meta": meta, "params": evolution.best_eval_params, "score": evolution.best_eval_score,
+                "generation": evolution.best_eval_generation,
+                "note": "params is the mean evaluated best over %d fresh episodes" % self.settings.eval_episodes})
+        run_files.write_json(self.paths["history"], {
+            "meta": meta, "columns": self.HISTORY_COLUMNS, "rows": self.history_rows})
+        run_files.write_json(self.paths["evaluations"], {
+            "meta": meta, "columns": self.EVALUATION_COLUMNS, "rows": self.evaluation_rows})
+
+
+def format_duration(seconds):
+    seconds = int(seconds)
+    if seconds >= 3600:
+        return "%dh%02dm" % (seconds // 3600, seconds % 3600 // 60)
+    return "%dm%02ds" % (seconds // 60, seconds % 60) if seconds >= 60 else "%ds" % seconds
+
+
+def progress_line(settings, record, evolution, recent_durations_s, invocation_elapsed_s):
+    row = dict(zip(record.HISTORY_COLUMNS, record.history_rows[-1]))
+    best = ("%.2f (gen %d)" % (evolution.best_eval_score, evolution.best_eval_generation)
+            if evolution.best_eval_score is not None else "-")
+    line = ("gen %4d  %8.1fs  mean %9.2f  min %9.2f  max %9.2f  std %8.2f  sigma %.4f  %7.0f steps/s  best eval %s"
+            % (row["generation"], row["elapsed_s"], row["fitness_mean"], row["fitness_min"], row["fitness_max"],
+               row["fitness_std"], row["sigma"], row["steps_per_s"], best))
+    if row["eval_score"] is not None:
+        line += "  eval %.2f" % row["eval_score"]
+    remaining = []
+    per_generation_s = float(np.mean(recent_durations_s))
+    if settings.generations is not None:
+        remaining.append((settings.generations - evolution.generation) * per_generation_s)
+    if settings.time_limit is not None:
+        remaining.append(settings.time_limit - invocation_elapsed_s)
+    if remaining:
+        line += "  eta %s" % format_duration(max(0.0, min(remaining)))
+    return line
+
+
+def stop_reason(settings, evolution, last_eval_score, invocation_elapsed_s):
+    if settings.target is not None and last_eval_score is not None and last_eval_score >= settings.target:
+        return "evaluation %.2f reached the target %.2f" % (last_eval_score, settings.target)
+    if settings.generations is not None and evolution.generation >= settings.generations:
+        return "completed %d generations" % evolution.generation
+    if settings.time_limit is not None and invocation_elapsed_s >= settings.time_limit:
+        return "time limit of %ss reached" % settings.time_limit
+    return None
+
+
+def run_master(channel, settings, game):
+    interrupted = []
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda number, _frame: interrupted.append(number))
+
+    record = RunRecord(settings, game)
+    if settings.resume:
+        saved = run_files.read_checkpoint(record.paths["checkpoint"])
+        stop_settings = {name: getattr(settings, name) for name in STOP_SETTINGS}
+        settings = dataclasses.replace(saved["settings"], resume=True, **stop_settings)
+        record.settings = settings
+        evolution = saved["evolution"]
+        record.history_rows = saved["history_rows"]
+        record.evaluation_rows = saved["evaluation_rows"]
+        record.elapsed_before_s = saved["elapsed_s"]
+        print("resuming %s after generation %d" % (settings.run_name, evolution.generation - 1), flush=True)
+    else:
+        evolution = new_evolution(settings, game)
+
+    worker_ranks = range(1, channel.size)
+    for rank in worker_ranks:
+        channel.send(mpi_protocol.Start(settings, evolution), rank)
+    print("%s: %s, %d parameters, population %d, %d workers, %d episode(s) per fitness, logs in %s"
+          % (settings.run_name, settings.optimizer, game.param_count, settings.popsize,
+             len(worker_ranks), settings.num_episode, settings.log_dir), flush=True)
+
+    dispatcher = JobDispatcher(channel, worker_ranks)
+    started_at = time.monotonic()
+    recent_durations_s = collections.deque(maxlen=10)
+    pending_summary = None
+    reason = stop_reason(settings, evolution, None, 0.0)
+    while reason is None:
+        generation_started_at = time.monotonic()
+        dispatcher.start(plan_jobs(settings, evolution))
+        evolution.candidates()  # ask the master's replica while the workers roll out
+        if pending_summary is not None:  # record the previous generation while the workers roll out
+            finish_generation(settings, record, evolution, pending_summary, started_at, recent_durations_s)
+            pending_summary = None
+        results = dispatcher.finish(lambda: bool(interrupted))
+        if results is None:
+            reason = "interrupted by signal %d" % interrupted[0]
+            break
+        fitness, steps, episode_cap, eval_rewards = summarise(settings, evolution, results)
+        eval_score = float(np.mean(eval_rewards)) if eval_rewards is not None else None
+        conclude = mpi_protocol.Conclude(evolution.generation, fitness, eval_score,
+                                         mean_digest(evolution.optimizer.current_param()), episode_cap)
+        for rank in worker_ranks:
+            channel.send(conclude, rank)
+        generation = evolution.generation
+        evolution.conclude(fitness, eval_score, episode_cap, settings.retrain)
+        duration_s = time.monotonic() - generation_started_at
+        recent_durations_s.append(duration_s)
+        pending_summary = GenerationSummary(generation, fitness, steps, episode_cap, eval_rewards, duration_s)
+        reason = stop_reason(settings, evolution, eval_score, time.monotonic() - started_at)
+    if pending_summary is not None:
+        finish_generation(settings, record, evolution, pending_summary, started_at, recent_durations_s)
+    stop_workers(channel, reason)
+    if evolution.generation > 0:
+        print("stopped: %s; generation %d is saved in %s (continue with --resume)"
+              % (reason, evolution.generation - 1, record.paths["current"]), flush=True)
+    else:
+        print("stopped: %s before any generation completed" % reason, flush=True)
+    return 0
+
+
+def finish_generation(settings, record, evolution, summary, started_at, recent_durations_s):
+    """Log and checkpoint a concluded generation."""
+    invocation_elapsed_s = time.monotonic() - started_at
+    elapsed_s = record.elapsed_before_s + invocation_elapsed_s
+    record.add(summary, evolution, elapsed_s)
+    record.save(evolution, elapsed_s)
+    print(progress_line(settings, record, evolution, recent_durations_s, invocation_elapsed_s), flush=True)
+
+
+# --------------------------------------------------------------------------- worker
+
+
+def run_worker(channel):
+    # pybullet prints from C to stdout when it connects; keep the master's log clean.
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)  # the master decides when to stop and tells us
+
+    import model
+
+    _, start = channel.receive(mpi_protocol.MASTER_RANK)
+    if isinstance(start, mpi_protocol.Stop):
+        channel.send(mpi_protocol.Stop("stopped"), mpi_protocol.MASTER_RANK)
+        channel.flush()
+        return 0
+    settings, evolution = start.settings, start.evolution
+    game = config.get_game(settings.game)
+    policy = model.make_model(game)
+    env = model.make_env(game)
+    inbox = collections.deque()
+    while True:
+        # Read everything that has arrived, so a Stop behind queued jobs is seen before they run.
+        arrived = channel.poll(mpi_protocol.MASTER_RANK)
+        while arrived is not None:
+            inbox.append(arrived[1])
+            arrived = channel.poll(mpi_protocol.MASTER_RANK)
+        if any(isinstance(message, mpi_protocol.Stop) for message in inbox):
+            break
+        if not inbox:
+            time.sleep(mpi_protocol.POLL_SLEEP_S)
+            continue
+        message = inbox.popleft()
+        if isinstance(message, mpi_protocol.Conclude):
+            digest = mean_digest(evolution.optimizer.current_param())
+            if digest != message.mean_digest:
+                raise RuntimeError("the optimizer replica on rank %d diverged from the master's at generation %d"
+                                   % (channel.rank, message.generation))
+            evolution.conclude(message.fitness, message.eval_score, message.episode_cap, settings.retrain)
+        else:
+            channel.send(run_job(channel.rank, settings, evolution, policy, env, message), mpi_protocol.MASTER_RANK)
+    env.close()
+    channel.send(mpi_protocol.Stop("stopped"), mpi_protocol.MASTER_RANK)
+    channel.flush()
+    return 0
+
+
+def run_job(rank, settings, evolution, policy, env, job):
+    import model
+
+    try:
+        policy.set_model_params(evolution.params_for(job))
+        rewards, steps = model.simulate(policy, env, num_episode=job.num_episode, seed=job.seed,
+                                        train_mode=not job.evaluation, max_len=job.max_len)
+    except Exception as error:
+        seeds = ", ".join(str(model.episode_seed(job.seed, episode)) for episode in range(job.num_episode))
+        raise RolloutError("rank %d failed in %s, generation %d, %s %d, episode seed%s %s: %s: %s"
+                           % (rank, settings.game, job.generation,
+                              "evaluation episode" if job.evaluation else "candidate", job.index,
+                              "s" if job.num_episode > 1 else "", seeds, type(error).__name__, error)) from error
+    return mpi_protocol.Result(job.generation, job.index, job.evaluation,
+                               np.asarray(rewards, dtype=np.float64), int(np.sum(steps)))
+
+
+class RolloutError(RuntimeError):
+    """An environment or policy failed on a worker; the message names rank, game and seed."""
+
+
+# --------------------------------------------------------------------------- entry
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if mpi_launch.needs_launch():
+        try:
+            settings = parse_settings(argv)
+            check_settings(settings)
+            return mpi_launch.run_under_mpiexec(settings.num_worker + 1,
+                                                [sys.executable, os.path.abspath(__file__)] + argv)
+        except (UsageError, mpi_launch.LaunchError) as error:
+            print("error: %s" % error, file=sys.stderr)
+            return 2
+    return run_rank(argv)
+
+
+def run_rank(argv):
+    from mpi4py import MPI
+
+    comm = MPI.COMM_WORLD
+    channel = mpi_protocol.Channel(comm)
+    try:
+        if channel.rank != mpi_protocol.MASTER_RANK:
+            return run_worker(channel)
+        try:
+            settings = parse_settings(argv)
+            game = check_settings(settings)
+        except SystemExit as exit_request:  # argparse already printed why (or --help)
+            stop_workers(channel, "usage error")
+            return int(exit_request.code or 0)
+        except UsageError as error:
+            print("error: %s" % error, file=sys.stderr, flush=True)
+            stop_workers(channel, "usage error")
+            return 2
+        if channel.size < 2:
+            print("error: training needs at least 2 MPI ranks (a master and a worker): use -np 2 or more",
+                  file=sys.stderr, flush=True)
+            return 2
+        return run_master(channel, settings, game)
+    except BaseException as error:
+        # An uncaught exception on one rank would leave the others waiting forever: end the job.
+        if isinstance(error, RolloutError):
+            print("error: %s" % error, file=sys.stderr)
+        else:
+            print("error: rank %d of %d crashed:" % (channel.rank, channel.size), file=sys.stderr)
+        traceback.print_exc(file=sys.stderr)
+        sys.stderr.flush()
+        comm.Abort(1)
+        return 1
+
+
+def stop_workers(channel, reason):
+    """Tell every worker to stop and wait until each has: a rank that exits early makes mpiexec kill the rest."""
+    worker_ranks = set(range(1, channel.size))
+    for rank in worker_ranks:
+        channel.send(mpi_protocol.Stop(reason), rank)
+    while worker_ranks:
+        rank, message = channel.receive()
+        if isinstance(message, mpi_protocol.Stop):  # results still in flight are dropped
+            worker_ranks.discard(rank)
+    channel.flush()
+
+
+if __name__ == "__main__":
+    import train  # run as the module `train`, so pickled checkpoints name train.Evolution, not __main__
+
+    sys.exit(train.main())
