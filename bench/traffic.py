@@ -1,0 +1,112 @@
+"""Bytes a worker receives per generation, for each optimizer, at n = 100 and n = 10000 parameters.
+
+    python bench/traffic.py            # launches itself under mpiexec with 3 ranks (2 workers)
+
+It drives the trainer's own pieces (train.Evolution, train.plan_jobs, train.JobDispatcher and
+mpi_protocol.Channel) with a sphere fitness in place of rollouts, so the counts are the real
+pickled messages of a run: the Jobs a worker is handed and the Conclude that ends each
+generation. The one-off Start message (the optimizer's whole state) is reported separately.
+"""
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import mpi_launch  # noqa: E402
+
+POPSIZE = 32
+GENERATIONS = 5
+SIZES = (100, 10000)
+
+
+def settings_for(optimizer_name):
+    import train
+
+    return train.Settings(game="sphere", optimizer=optimizer_name, num_worker=2, num_worker_trial=POPSIZE // 2,
+                          eval_steps=10**9)
+
+
+def master(channel):
+    import numpy as np
+
+    import es
+    import mpi_protocol
+    import train
+
+    print("%-8s %8s %14s %18s %16s" % ("optimizer", "params", "start bytes", "bytes/generation", "per parameter"))
+    worker_ranks = range(1, channel.size)
+    for optimizer_name in train.OPTIMIZERS:
+        for num_params in SIZES:
+            settings = settings_for(optimizer_name)
+            evolution = train.Evolution(es.make_optimizer(optimizer_name, num_params, POPSIZE, seed=1))
+            for rank in worker_ranks:
+                channel.send(mpi_protocol.Start(settings, evolution), rank)
+            dispatcher = train.JobDispatcher(channel, worker_ranks)
+            for _ in range(GENERATIONS):
+                dispatcher.start(train.plan_jobs(settings, evolution))
+                results = dispatcher.finish(lambda: False)
+                fitness = np.empty(POPSIZE)
+                for result in results:
+                    fitness[result.index] = result.episode_rewards[0]
+                conclude = mpi_protocol.Conclude(evolution.generation, fitness, None,
+                                                 train.mean_digest(evolution.optimizer.current_param()), -1)
+                for rank in worker_ranks:
+                    channel.send(conclude, rank)
+                evolution.conclude(fitness, None, -1, False)
+            counts = []
+            for rank in worker_ranks:
+                channel.send(mpi_protocol.Stop("next"), rank)
+            for _ in worker_ranks:
+                _, message = channel.receive()
+                counts.append(message)
+            start_bytes = float(np.mean([count[0] for count in counts]))
+            per_generation = float(np.mean([count[1] for count in counts])) / GENERATIONS
+            print("%-8s %8d %14.0f %18.0f %16.4f" % (optimizer_name, num_params, start_bytes, per_generation,
+                                                      per_generation / num_params), flush=True)
+    for rank in worker_ranks:
+        channel.send(None, rank)
+
+
+def worker(channel):
+    import numpy as np
+
+    import mpi_protocol
+    import train
+
+    while True:
+        _, start = channel.receive(0)
+        if start is None:
+            return
+        start_bytes = channel.bytes_received
+        evolution = start.evolution
+        while True:
+            _, message = channel.receive(0)
+            if isinstance(message, mpi_protocol.Stop):
+                break
+            if isinstance(message, mpi_protocol.Conclude):
+                assert train.mean_digest(evolution.optimizer.current_param()) == message.mean_digest
+                evolution.conclude(message.fitness, None, -1, False)
+                continue
+            params = evolution.params_for(message)
+            fitness = -float(np.sum((params - 0.5) ** 2))
+            channel.send(mpi_protocol.Result(message.generation, message.index, False, np.array([fitness]), 1, 0.0), 0)
+        generation_bytes = channel.bytes_received - start_bytes
+        channel.send((start_bytes, generation_bytes), 0)
+        channel.bytes_received = 0
+
+
+def main():
+    if mpi_launch.needs_launch():
+        return mpi_launch.run_under_mpiexec(3, [sys.executable, os.path.abspath(__file__)])
+    from mpi4py import MPI
+
+    import mpi_protocol
+
+    channel = mpi_protocol.Channel(MPI.COMM_WORLD)
+    (master if channel.rank == 0 else worker)(channel)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
