@@ -1,0 +1,308 @@
+"""Registry of named games: the environment each one plays and the network that plays it.
+
+A game of estool's name keeps estool's network (sizes, output activation, noise, time input),
+so that parameter files published for estool load here and play the same.
+
+    get_game("bullet_racecar")    # a registered game
+    get_game("Pendulum-v1")       # any gymnasium id: the network is sized from the env's spaces
+
+`python config.py` prints the table.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import difflib
+import math
+import os
+import sys
+import types
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+
+ACTIVATIONS = ("tanh", "relu", "sigmoid", "passthru", "softmax")
+# How the network's output becomes env.step's action (see Game.action_mode).
+ACTION_MODES = ("raw", "scale", "argmax")
+# Hidden layers of a network made for a gymnasium id given directly (estool's size for small tasks).
+DEFAULT_HIDDEN_LAYERS = (32, 16)
+
+
+class UnknownGameError(ValueError):
+    """A game name that is neither registered here nor a gymnasium id; the message is one line."""
+
+
+class UnsupportedEnvError(UnknownGameError):
+    """A gymnasium id whose observation or action space a feed-forward policy cannot play."""
+
+
+@dataclass(frozen=True)
+class Game:
+    """One trainable task: an environment and the policy network that plays it.
+
+    output_noise[i] says whether layer i (hidden 1, hidden 2, output) has an evolved log-std per
+    unit; as in estool it is indexed by layer, so a one-hidden-layer net (layers[1] == 0) uses
+    entries 0 and 1 and ignores entry 2.
+    action_mode: 'raw' passes the output vector to env.step as it is (estool's games);
+    'scale' maps tanh outputs in [-1, 1] onto [action_low, action_high]; 'argmax' picks the index
+    of the largest output, plus action_low[0] (a Discrete space's start).
+    """
+
+    name: str
+    env_id: str
+    input_size: int
+    output_size: int
+    layers: tuple[int, int]
+    activation: str
+    noise_bias: float = 0.0
+    output_noise: tuple[bool, bool, bool] = (False, False, False)
+    time_factor: int = 0
+    max_steps: int | None = None
+    env_kwargs: tuple[tuple[str, object], ...] = ()
+    description: str = ""
+    action_mode: str = "raw"
+    action_low: tuple[float, ...] = ()
+    action_high: tuple[float, ...] = ()
+
+    def __post_init__(self):
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"{self.name}: activation {self.activation!r} is not one of {ACTIVATIONS}")
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"{self.name}: action_mode {self.action_mode!r} is not one of {ACTION_MODES}")
+        if len(self.layers) != 2 or self.layers[0] < 1 or self.layers[1] < 0:
+            raise ValueError(f"{self.name}: layers must be (h1 >= 1, h2 >= 0), got {self.layers}")
+        if len(self.output_noise) != 3:
+            raise ValueError(f"{self.name}: output_noise needs 3 flags, got {self.output_noise}")
+        if self.input_size < 1 or self.output_size < 1:
+            raise ValueError(f"{self.name}: input and output sizes must be positive")
+        if self.action_mode == "scale" and not (
+            len(self.action_low) == len(self.action_high) == self.output_size
+        ):
+            raise ValueError(f"{self.name}: action_mode 'scale' needs one low and high per output")
+
+    @property
+    def layer_shapes(self) -> tuple[tuple[int, int], ...]:
+        """(inputs, outputs) of each layer; the time input, if any, is one more input to the first."""
+        first_inputs = self.input_size + (1 if self.time_factor > 0 else 0)
+        hidden = [size for size in self.layers if size > 0]
+        sizes = [first_inputs, *hidden, self.output_size]
+        return tuple(zip(sizes[:-1], sizes[1:]))
+
+    @property
+    def param_count(self) -> int:
+        """Length of the flat parameter vector: per layer weights, biases, then noise log-stds."""
+        return sum(
+            inputs * outputs + outputs + (outputs if self.output_noise[index] else 0)
+            for index, (inputs, outputs) in enumerate(self.layer_shapes)
+        )
+
+    @property
+    def env_kwargs_dict(self) -> dict[str, object]:
+        return dict(self.env_kwargs)
+
+    def summary(self) -> str:
+        """One line describing the network, for logs."""
+        hidden = "-".join(str(size) for size in self.layers if size > 0)
+        noise = "".join("T" if flag else "F" for flag in self.output_noise)
+        time_part = f" time/{self.time_factor}" if self.time_factor > 0 else ""
+        return (
+            f"{self.name}: {self.env_id} {self.input_size}{time_part} -> {hidden} -> "
+            f"{self.output_size} {self.activation}, noise {noise} bias {self.noise_bias}, "
+            f"{self.param_count} params"
+        )
+
+
+def _estool_games() -> tuple[Game, ...]:
+    """estool's games that have an environment here (see shared/ESTOOL_GAMES.md).
+
+    Left out, for want of the env: bullet_cartpole (no CartPoleContinuousBulletEnv in
+    pybullet_envs_gymnasium), bullet_ant_custom (NoDeathAnt), slimevolley, rocketlander, carracing
+    (estool's 64-number latent input), osimrun and the roboschool games. bullet_reacher is
+    estool's robo_reacher network on the pybullet reacher, whose spaces are the same (9 in, 2 out).
+    Observation and action sizes of every env here match estool's table.
+    """
+    fff, fft, ttt = (False, False, False), (False, False, True), (True, True, True)
+    return (
+        Game("cartpole_swingup", "CartPoleSwingUp-v0", 5, 1, (10, 0), "tanh", max_steps=1000,
+             description="swing a pole up from hanging and balance it on a cart (custom env)"),
+        Game("bullet_pendulum", "InvertedPendulumSwingupBulletEnv-v0", 5, 1, (25, 5), "passthru",
+             output_noise=fft, time_factor=1000,
+             description="pybullet inverted pendulum swing-up on a cart"),
+        Game("bullet_double_pendulum", "InvertedDoublePendulumBulletEnv-v0", 9, 1, (45, 5),
+             "passthru", output_noise=fft,
+             description="pybullet inverted double pendulum balanced on a cart"),
+        Game("bullet_reacher", "ReacherBulletEnv-v0", 9, 2, (45, 10), "passthru",
+             output_noise=fft, time_factor=1000,
+             description="pybullet two-joint arm reaching a target (estool's robo_reacher network)"),
+        Game("bullet_ant", "AntBulletEnv-v0", 28, 8, (64, 32), "tanh", output_noise=fft,
+             time_factor=1000, description="pybullet four-legged ant walking forward"),
+        Game("bullet_ant_deterministic", "AntBulletEnv-v0", 28, 8, (32, 16), "tanh",
+             time_factor=1000, description="pybullet ant with a smaller net and no output noise"),
+        Game("bullet_ant_tiny", "AntBulletEnv-v0", 28, 8, (16, 0), "tanh", output_noise=fft,
+             time_factor=1000, description="pybullet ant with one 16-unit hidden layer"),
+        Game("bullet_half_cheetah", "HalfCheetahBulletEnv-v0", 26, 6, (64, 32), "tanh",
+             description="pybullet half cheetah running forward"),
+        Game("bullet_walker", "Walker2DBulletEnv-v0", 22, 6, (110, 30), "passthru",
+             output_noise=fft, time_factor=1000, description="pybullet 2D biped walker"),
+        Game("bullet_hopper", "HopperBulletEnv-v0", 15, 3, (75, 15), "passthru",
+             output_noise=fft, time_factor=1000, description="pybullet one-legged hopper"),
+        Game("bullet_humanoid", "HumanoidBulletEnv-v0", 44, 17, (220, 85), "passthru",
+             output_noise=fft, time_factor=1000, description="pybullet 3D humanoid walking"),
+        Game("bullet_racecar", "RacecarBulletEnv-v0", 2, 2, (20, 20), "passthru",
+             time_factor=1000, max_steps=1000,
+             description="pybullet racecar driving to a ball (custom env)"),
+        Game("bullet_minitaur", "MinitaurBulletEnv-v0", 28, 8, (64, 32), "tanh",
+             max_steps=1000, description="pybullet minitaur quadruped running (custom env)"),
+        Game("bullet_minitaur_stoc", "MinitaurBulletEnv-v0", 28, 8, (64, 32), "tanh",
+             output_noise=ttt, max_steps=1000,
+             description="minitaur with evolved noise on every layer (custom env)"),
+        Game("bullet_minitaur_duck", "MinitaurDuckBulletEnv-v0", 28, 8, (64, 32), "tanh",
+             max_steps=1000, description="minitaur carrying a duck on its back (custom env)"),
+        Game("bullet_minitaur_duck_stoc", "MinitaurDuckBulletEnv-v0", 28, 8, (64, 32), "tanh",
+             noise_bias=-1.0, output_noise=ttt, max_steps=1000,
+             description="minitaur with duck, evolved noise on every layer (custom env)"),
+        Game("bullet_minitaur_ball", "MinitaurBallBulletEnv-v0", 28, 8, (64, 32), "tanh",
+             max_steps=1000, description="minitaur carrying a ball on its back (custom env)"),
+        Game("bullet_minitaur_ball_stoc", "MinitaurBallBulletEnv-v0", 28, 8, (64, 32), "tanh",
+             noise_bias=-1.0, output_noise=ttt, max_steps=1000,
+             description="minitaur with ball, evolved noise on every layer (custom env)"),
+        Game("bullet_kuka_grasping", "KukaBulletEnv-v0", 9, 3, (64, 32), "tanh", max_steps=1000,
+             description="pybullet kuka arm grasping an object from a tray (custom env)"),
+        Game("bullet_kuka_grasping_stoc", "KukaBulletEnv-v0", 9, 3, (64, 32), "tanh",
+             output_noise=fft, max_steps=1000,
+             description="kuka grasping with evolved output noise (custom env)"),
+        Game("biped", "BipedalWalker-v3", 24, 4, (40, 40), "tanh",
+             description="Box2D bipedal walker on easy terrain"),
+        Game("bipedhard", "BipedalWalkerHardcore-v3", 24, 4, (40, 40), "tanh",
+             description="Box2D bipedal walker with stumps, pits and stairs"),
+        Game("bipedhard_stoc", "BipedalWalkerHardcore-v3", 24, 4, (120, 20), "passthru",
+             output_noise=ttt, time_factor=1000,
+             description="hardcore walker, bigger net with evolved noise on every layer"),
+    )
+
+
+def _build_registry() -> types.MappingProxyType:
+    games = _estool_games()
+    by_name = {game.name: game for game in games}
+    if len(by_name) != len(games):
+        raise RuntimeError("config.py registers a game name twice")
+    return types.MappingProxyType(by_name)
+
+
+GAMES: Mapping[str, Game] = _build_registry()
+
+
+@contextlib.contextmanager
+def silenced_stdout() -> Iterator[None]:
+    """Send file descriptor 1 to /dev/null, so C-level prints (pybullet's argv[0]=) don't reach stdout."""
+    sys.stdout.flush()
+    saved_fd = os.dup(1)
+    devnull_fd = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull_fd, 1)
+        yield
+    finally:
+        # C stdio may still hold buffered text meant for the silenced descriptor.
+        with contextlib.suppress(Exception):
+            ctypes.CDLL(None).fflush(None)
+        sys.stdout.flush()
+        os.dup2(saved_fd, 1)
+        os.close(saved_fd)
+        os.close(devnull_fd)
+
+
+def register_all_envs() -> None:
+    """Make every env id a game can name known to gymnasium: ours and pybullet_envs_gymnasium's."""
+    import pybullet_envs_gymnasium  # noqa: F401  (registers its ids on import)
+
+    from custom_envs import register_envs
+
+    register_envs()
+
+
+def gymnasium_ids() -> list[str]:
+    import gymnasium
+
+    register_all_envs()
+    return sorted(gymnasium.registry)
+
+
+def get_game(name: str) -> Game:
+    """The game of that name, or a network sized for a gymnasium id given directly."""
+    game = GAMES.get(name)
+    if game is not None:
+        return game
+    import gymnasium
+
+    register_all_envs()
+    if name in gymnasium.registry:
+        return game_from_env_id(name)
+    raise UnknownGameError(unknown_game_message(name))
+
+
+def unknown_game_message(name: str) -> str:
+    """One line: what was wrong, the closest names, and where the list is."""
+    candidates = list(GAMES) + gymnasium_ids()
+    by_lower = {candidate.lower(): candidate for candidate in candidates}
+    close = difflib.get_close_matches(name.lower(), list(by_lower), n=5, cutoff=0.6)
+    hint = f"did you mean {', '.join(by_lower[match] for match in close)}? " if close else ""
+    return (
+        f"unknown game {name!r}: {hint}give a game name (`python config.py` lists them) "
+        f"or a registered gymnasium id such as Pendulum-v1"
+    )
+
+
+def game_from_env_id(env_id: str) -> Game:
+    """Size a network from the env's spaces: Box actions get tanh outputs scaled to the bounds
+    (identity if a bound is infinite), Discrete actions the argmax of the outputs."""
+    import gymnasium
+    import numpy as np
+    from gymnasium import spaces
+
+    try:
+        with silenced_stdout():
+            env = gymnasium.make(env_id, disable_env_checker=True)
+    except Exception as error:  # e.g. a MuJoCo env whose package is not installed
+        first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
+        raise UnsupportedEnvError(f"{env_id} cannot be created here ({first_line}); pick another env") from None
+    try:
+        observation_space, action_space = env.observation_space, env.action_space
+    finally:
+        with silenced_stdout():
+            env.close()
+    if not isinstance(observation_space, spaces.Box):
+        raise UnsupportedEnvError(
+            f"{env_id} has a {type(observation_space).__name__} observation space: "
+            f"only Box observations can feed a feed-forward policy; pick another env"
+        )
+    input_size = int(np.prod(observation_space.shape))
+    common = dict(name=env_id, env_id=env_id, input_size=input_size,
+                  layers=DEFAULT_HIDDEN_LAYERS)
+    if isinstance(action_space, spaces.Discrete):
+        return Game(**common, output_size=int(action_space.n), activation="passthru",
+                    action_mode="argmax", action_low=(int(action_space.start),),
+                    description=f"{env_id} (network sized from its spaces, argmax action)")
+    if isinstance(action_space, spaces.Box) and len(action_space.shape) == 1:
+        low = tuple(float(value) for value in action_space.low)
+        high = tuple(float(value) for value in action_space.high)
+        output_size = int(action_space.shape[0])
+        if all(math.isfinite(value) for value in low + high):
+            return Game(**common, output_size=output_size, activation="tanh",
+                        action_mode="scale", action_low=low, action_high=high,
+                        description=f"{env_id} (network sized from its spaces, tanh scaled to bounds)")
+        return Game(**common, output_size=output_size, activation="passthru",
+                    description=f"{env_id} (network sized from its spaces, unbounded actions)")
+    raise UnsupportedEnvError(
+        f"{env_id} has a {type(action_space).__name__} action space of shape {action_space.shape}: "
+        f"only Discrete and 1-D Box actions are supported; pick another env"
+    )
+
+
+def main() -> int:
+    for game in GAMES.values():
+        print(f"{game.name:28s} {game.param_count:6d}  {game.env_id:36s} {game.description}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,486 @@
+"""The policy network, episode rollouts, parameter files, and the replay/record CLI.
+
+    python model.py bullet_racecar log/bullet_racecar.cma.1.32.best.json --episodes 100
+    python model.py cartpole_swingup best.json --record swingup.gif
+
+The network and its flat parameter layout are estool's, so estool's published models load and
+score the same: per layer, the (inputs, outputs) weight matrix row-major, the bias, then (where the
+game enables output noise for that layer) a log-std per unit. Noise of std
+exp(0.5 * log_std + noise_bias) is added before the layer's activation in stochastic mode only.
+Hidden layers use tanh (relu for 'relu' games); the output layer uses the game's activation. estool
+indexed a 3-list of activations by layer, so its one-hidden-layer nets used the hidden activation
+on the output; every such estool game is 'tanh', where the two agree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+import types
+from collections.abc import Callable
+
+import gymnasium
+import numpy as np
+
+import config
+from config import Game, UnknownGameError, get_game, silenced_stdout
+
+# Log-std is scaled by this before exp(), as in estool.
+NOISE_LOG_STD_FACTOR = 0.5
+DEFAULT_RECORD_FPS = 30
+RECORD_EXTENSIONS = (".gif", ".mp4")
+
+
+class ParamFileError(ValueError):
+    """A parameter file that cannot be used for the game; the message is one line."""
+
+
+class NonFiniteError(RuntimeError):
+    """The environment returned a NaN or infinite observation or reward."""
+
+
+class UsageError(ValueError):
+    """A bad command-line value; the message is one line."""
+
+
+def _identity(x: np.ndarray) -> np.ndarray:
+    return x
+
+
+def _relu(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, 0.0)
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def _softmax(x: np.ndarray) -> np.ndarray:
+    exp = np.exp(x - np.max(x, axis=-1, keepdims=True))
+    return exp / np.sum(exp, axis=-1, keepdims=True)
+
+
+# 'relu' games use relu on hidden layers and the identity on the output, as in estool.
+OUTPUT_ACTIVATIONS = types.MappingProxyType({
+    "tanh": np.tanh,
+    "relu": _identity,
+    "passthru": _identity,
+    "sigmoid": _sigmoid,
+    "softmax": _softmax,
+})
+
+
+class Model:
+    """A feed-forward policy for one game; set its parameters, then ask it for actions."""
+
+    def __init__(self, game: Game):
+        self.game = game
+        self.layer_shapes = game.layer_shapes
+        self.param_count = game.param_count
+        self.time_factor = float(game.time_factor)
+        self.has_time_input = game.time_factor > 0
+        hidden = _relu if game.activation == "relu" else np.tanh
+        last = len(self.layer_shapes) - 1
+        self.activations = [
+            OUTPUT_ACTIVATIONS[game.activation] if index == last else hidden
+            for index in range(len(self.layer_shapes))
+        ]
+        # Layer i's noise flag is output_noise[i], estool's indexing (see config.Game).
+        self.noisy_layers = [bool(game.output_noise[index]) for index in range(len(self.layer_shapes))]
+        self.is_stochastic = any(self.noisy_layers) or game.activation == "softmax"
+        # Input row reused every step: observation, then the time input.
+        self._input = np.zeros(self.layer_shapes[0][0])
+        self._action_low = np.asarray(game.action_low, dtype=np.float64)
+        self._action_span = np.asarray(game.action_high, dtype=np.float64) - self._action_low
+        self.set_model_params(np.zeros(self.param_count))
+
+    def set_model_params(self, params: np.ndarray) -> None:
+        """Load a flat parameter vector in estool's layout."""
+        flat = np.array(params, dtype=np.float64).ravel()
+        if flat.size != self.param_count:
+            raise ValueError(
+                f"{self.game.name}'s network needs {self.param_count} parameters, got {flat.size}"
+            )
+        if not np.isfinite(flat).all():
+            raise ValueError(f"parameters for {self.game.name} contain NaN or infinite values")
+        self.params = flat
+        # Per layer: (weights, bias, noise std or None, activation); views into self.params.
+        self.layers = []
+        pointer = 0
+        for (inputs, outputs), noisy, activation in zip(
+            self.layer_shapes, self.noisy_layers, self.activations
+        ):
+            weights = flat[pointer:pointer + inputs * outputs].reshape(inputs, outputs)
+            pointer += inputs * outputs
+            bias = flat[pointer:pointer + outputs]
+            pointer += outputs
+            noise_std = None
+            if noisy:
+                log_std = flat[pointer:pointer + outputs]
+                pointer += outputs
+                noise_std = np.exp(NOISE_LOG_STD_FACTOR * log_std + self.game.noise_bias)
+            self.layers.append((weights, bias, noise_std, activation))
+
+    def random_params(self, rng: np.random.Generator, stdev: float = 0.1) -> np.ndarray:
+        """A Gaussian parameter vector of the right length (for tests and starting points)."""
+        return rng.standard_normal(self.param_count) * stdev
+
+    def forward(self, obs_batch: np.ndarray, t, rng: np.random.Generator | None = None,
+                deterministic: bool = False) -> np.ndarray:
+        """Outputs after the output activation for a batch of observations, shape (B, out).
+
+        t is the step index, a scalar or one per row; it is used only if the game has a time input.
+        """
+        obs_batch = np.asarray(obs_batch, dtype=np.float64)
+        rows = obs_batch.reshape(obs_batch.shape[0], -1)
+        if self.has_time_input:
+            time_column = np.broadcast_to(np.asarray(t, dtype=np.float64) / self.time_factor,
+                                          (rows.shape[0],))
+            rows = np.concatenate([rows, time_column[:, None]], axis=1)
+        self._check_input_width(rows.shape[1])
+        h = rows
+        for weights, bias, noise_std, activation in self.layers:
+            h = h @ weights + bias
+            if noise_std is not None and not deterministic:
+                h = h + self._require_rng(rng).standard_normal(h.shape) * noise_std
+            h = activation(h)
+        return h
+
+    def get_action(self, obs: np.ndarray, t: int, rng: np.random.Generator | None = None,
+                   deterministic: bool = False):
+        """The action for env.step at step t; deterministic=True drops noise and sampling."""
+        row = self._input
+        try:
+            if self.has_time_input:
+                row[:-1] = np.ravel(obs)
+                row[-1] = t / self.time_factor
+            else:
+                row[:] = np.ravel(obs)
+        except ValueError:
+            self._check_input_width(np.size(obs) + (1 if self.has_time_input else 0))
+            raise
+        h = row
+        for weights, bias, noise_std, activation in self.layers:
+            h = h @ weights + bias
+            if noise_std is not None and not deterministic:
+                h += self._require_rng(rng).standard_normal(h.shape[0]) * noise_std
+            h = activation(h)
+        return self._to_action(h, rng, deterministic)
+
+    def _to_action(self, outputs: np.ndarray, rng, deterministic: bool):
+        if self.game.activation == "softmax":
+            if deterministic:
+                index = int(np.argmax(outputs))
+            else:
+                # Sample a category from the probabilities, as estool's sample() did.
+                cumulative = np.cumsum(outputs)
+                index = int(np.searchsorted(cumulative, self._require_rng(rng).random() * cumulative[-1],
+                                            side="right"))
+                index = min(index, outputs.shape[0] - 1)
+            return index + (int(self.game.action_low[0]) if self.game.action_mode == "argmax" else 0)
+        mode = self.game.action_mode
+        if mode == "raw":
+            return outputs
+        if mode == "scale":
+            return self._action_low + (outputs + 1.0) * 0.5 * self._action_span
+        return int(self.game.action_low[0]) + int(np.argmax(outputs))
+
+    def _require_rng(self, rng):
+        if rng is None:
+            raise ValueError(
+                f"{self.game.name}'s policy is stochastic: pass rng (a numpy Generator) or deterministic=True"
+            )
+        return rng
+
+    def _check_input_width(self, width: int) -> None:
+        if width != self.layer_shapes[0][0]:
+            raise ValueError(
+                f"{self.game.name} expects {self.game.input_size} observation values, got "
+                f"{width - (1 if self.has_time_input else 0)}"
+            )
+
+
+def make_model(game: Game) -> Model:
+    return Model(game)
+
+
+def make_env(game: Game, render_mode: str | None = None):
+    """The game's env with only a TimeLimit wrapper, reset once so every later episode starts alike.
+
+    pybullet envs load their scene on the first reset and restore it on later ones, and the two
+    give slightly different episodes; the warm-up reset here makes every episode a 'later' one.
+    """
+    config.register_all_envs()
+    # OrderEnforcing and PassiveEnvChecker cost time on every step and catch nothing simulate() does.
+    spec = dataclasses.replace(gymnasium.spec(game.env_id), order_enforce=False)
+    kwargs = game.env_kwargs_dict
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
+    with silenced_stdout():
+        env = gymnasium.make(spec, max_episode_steps=game.max_steps, disable_env_checker=True, **kwargs)
+        if type(env.unwrapped).__name__ == "BipedalWalker":
+            env = FreshBox2DWorld(env)
+        env.reset(seed=0)
+    return env
+
+
+class FreshBox2DWorld(gymnasium.Wrapper):
+    """BipedalWalker keeps one Box2D world across resets, and the world's history changes later
+    episodes of the same seed; a new world per reset makes an episode depend on its seed only."""
+
+    def __init__(self, env):
+        import Box2D
+
+        super().__init__(env)
+        self._new_world = Box2D.b2World
+
+    def reset(self, **kwargs):
+        walker = self.env.unwrapped
+        walker._destroy()
+        walker.world = self._new_world()
+        return self.env.reset(**kwargs)
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The env seed of episode `episode` of a job whose seed is `seed`."""
+    if seed < 0 or episode < 0:
+        raise ValueError(f"seeds and episode indices must be >= 0, got seed {seed}, episode {episode}")
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
+def policy_noise_rng(seed: int, episode: int) -> np.random.Generator:
+    """The Generator for the policy's noise in that episode: a child of the env seed's sequence,
+    so it never replays the env's own random stream."""
+    return np.random.default_rng(np.random.SeedSequence([seed, episode]).spawn(1)[0])
+
+
+def simulate(model: Model, env, num_episode: int = 1, seed: int = 0, train_mode: bool = True,
+             max_len: int = -1, frame_callback: Callable[[], None] | None = None
+             ) -> tuple[list[float], list[int]]:
+    """Run episodes; return each one's total reward and step count.
+
+    Episode i resets with seed episode_seed(seed, i) and draws policy noise from
+    policy_noise_rng(seed, i). train_mode=True samples the policy's noise (estool's training);
+    False plays the mean action. max_len > 0 caps an episode's steps. frame_callback, if given,
+    is called after every reset and step (to render or record).
+    """
+    rewards, steps = [], []
+    for episode in range(num_episode):
+        env_seed = episode_seed(seed, episode)
+        rng = policy_noise_rng(seed, episode)
+        obs, _ = env.reset(seed=env_seed)
+        _check_finite(obs, 0.0, env, episode, env_seed, 0)
+        if frame_callback is not None:
+            frame_callback()
+        total_reward = 0.0
+        t = 0
+        while True:
+            action = model.get_action(obs, t, rng, deterministic=not train_mode)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            t += 1
+            reward = float(reward)
+            if not (math.isfinite(reward) and np.isfinite(obs).all()):
+                _check_finite(obs, reward, env, episode, env_seed, t)
+            total_reward += reward
+            if frame_callback is not None:
+                frame_callback()
+            if terminated or truncated or t == max_len:
+                break
+        rewards.append(total_reward)
+        steps.append(t)
+    return rewards, steps
+
+
+def _check_finite(obs, reward: float, env, episode: int, env_seed: int, step: int) -> None:
+    bad = []
+    if not np.isfinite(obs).all():
+        bad.append("observation")
+    if not math.isfinite(reward):
+        bad.append(f"reward ({reward})")
+    if bad:
+        env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+        raise NonFiniteError(
+            f"{env_id} returned a non-finite {' and '.join(bad)} at step {step} of episode "
+            f"{episode} (env seed {env_seed})"
+        )
+
+
+def load_params(path: str, game: Game) -> tuple[np.ndarray, dict]:
+    """Parameters from our JSON files ({"params": [...], ...}) or estool's ([params, score] or
+    [params...]); info holds the file's other fields (estool's score as "score")."""
+    try:
+        with open(path, encoding="utf-8") as file:
+            content = json.load(file)
+    except FileNotFoundError:
+        raise ParamFileError(f"{path}: no such file; give the path of a parameter .json file") from None
+    except IsADirectoryError:
+        raise ParamFileError(f"{path} is a directory; give the path of a parameter .json file") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ParamFileError(
+            f"{path} is not JSON ({error}); give a parameter file written by train.py or estool"
+        ) from None
+    except OSError as error:
+        raise ParamFileError(f"cannot read {path}: {error.strerror}") from None
+
+    shape_hint = 'expected {"params": [...]}, estool\'s [params, score] or a list of numbers'
+    if isinstance(content, dict):
+        if "params" not in content:
+            raise ParamFileError(f"{path} has no \"params\" key: {shape_hint}")
+        raw, info = content["params"], {k: v for k, v in content.items() if k != "params"}
+        info["format"] = "ours"
+    elif isinstance(content, list) and len(content) == 2 and isinstance(content[0], list):
+        raw, info = content[0], {"score": content[1], "format": "estool"}
+    elif isinstance(content, list):
+        raw, info = content, {"format": "plain list"}
+    else:
+        raise ParamFileError(f"{path} holds a JSON {type(content).__name__}: {shape_hint}")
+
+    if not isinstance(raw, list) or not all(
+        isinstance(value, (int, float)) and not isinstance(value, bool) for value in raw
+    ):
+        raise ParamFileError(f"{path}: the parameters are not a flat list of numbers; {shape_hint}")
+    params = np.array(raw, dtype=np.float64)
+    if params.size != game.param_count:
+        raise ParamFileError(
+            f"{path} has {params.size} parameters but {game.name}'s network needs "
+            f"{game.param_count}: was it trained for another game?"
+        )
+    if not np.isfinite(params).all():
+        raise ParamFileError(f"{path} contains NaN or infinite parameters; it cannot be replayed")
+    return params, info
+
+
+class FrameWriter:
+    """Writes rgb frames to a .gif (pillow) or .mp4 (ffmpeg) file, one frame at a time."""
+
+    def __init__(self, path: str, fps: float):
+        import imageio.v2
+        import imageio.v3
+
+        self.path = path
+        self.frame_count = 0
+        if path.lower().endswith(".gif"):
+            self._file = imageio.v3.imopen(path, "w", plugin="pillow")
+            # GIF delays are in whole centiseconds; loop=0 repeats forever.
+            self._write = lambda frame: self._file.write(frame, duration=1000.0 / fps, loop=0)
+        else:
+            # H.264 needs even sizes only; the default 16-pixel blocks would resize most frames.
+            self._file = imageio.v2.get_writer(path, format="FFMPEG", fps=fps, macro_block_size=2)
+            self._write = self._file.append_data
+
+    def append(self, frame) -> None:
+        if frame is None:
+            raise RuntimeError("env.render() returned no frame in rgb_array mode")
+        self._write(np.asarray(frame, dtype=np.uint8))
+        self.frame_count += 1
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _parse_args(argv):
+    parser = argparse.ArgumentParser(
+        prog="model.py",
+        description="Replay a trained policy: print each episode's reward and steps, "
+                    "optionally show it (--render) or record it (--record).",
+    )
+    parser.add_argument("game", help="a game name from config.py or a gymnasium id")
+    parser.add_argument("file", help="parameter file: ours ({\"params\": ...}) or estool's")
+    parser.add_argument("--episodes", type=int, default=1,
+                        help="episodes to play (100 is the 'solved' test); default 1")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the episodes; default 0")
+    parser.add_argument("--render", action="store_true", help="show the episodes in a window")
+    parser.add_argument("--record", metavar="OUT", help="write a video: OUT.mp4 or OUT.gif")
+    parser.add_argument("--max_steps", type=int, default=-1, help="cap each episode's steps")
+    parser.add_argument("--stochastic", action="store_true",
+                        help="sample the policy's noise as in training (default: mean action)")
+    return parser.parse_args(argv)
+
+
+def _validate(args) -> None:
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    if args.max_steps == 0 or args.max_steps < -1:
+        raise UsageError(f"--max_steps must be a positive number of steps, got {args.max_steps}")
+    if args.record is not None:
+        extension = os.path.splitext(args.record)[1].lower()
+        if extension not in RECORD_EXTENSIONS:
+            raise UsageError(f"--record {args.record}: give a file ending in .mp4 or .gif")
+        if args.render:
+            raise UsageError("--render and --record cannot be combined: pick one")
+
+
+def _wall_clock_pacer(fps: float) -> Callable[[], None]:
+    """Sleeps so that frames are shown no faster than fps (envs draw themselves in 'human' mode)."""
+    period_s = 1.0 / fps
+    next_frame_s = time.perf_counter()
+
+    def pace():
+        nonlocal next_frame_s
+        next_frame_s += period_s
+        delay_s = next_frame_s - time.perf_counter()
+        if delay_s > 0:
+            time.sleep(delay_s)
+        else:
+            next_frame_s = time.perf_counter()
+
+    return pace
+
+
+def main(argv=None) -> int:
+    args = _parse_args(argv)
+    try:
+        _validate(args)
+        game = get_game(args.game)
+        params, info = load_params(args.file, game)
+    except (UsageError, UnknownGameError, ParamFileError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if info.get("game") not in (None, game.name):
+        print(f"note: {args.file} says it was written for game {info['game']!r}", file=sys.stderr)
+
+    model = make_model(game)
+    model.set_model_params(params)
+    render_mode = "human" if args.render else "rgb_array" if args.record else None
+    env = make_env(game, render_mode=render_mode)
+    fps = float(env.metadata.get("render_fps") or DEFAULT_RECORD_FPS)
+    writer = None
+    frame_callback = None
+    if args.record:
+        os.makedirs(os.path.dirname(os.path.abspath(args.record)), exist_ok=True)
+        writer = FrameWriter(args.record, fps)
+        frame_callback = lambda: writer.append(env.render())  # noqa: E731
+    elif args.render:
+        frame_callback = _wall_clock_pacer(fps)
+
+    mode = "stochastic" if args.stochastic else "deterministic"
+    try:
+        rewards, steps = simulate(model, env, num_episode=args.episodes, seed=args.seed,
+                                  train_mode=args.stochastic, max_len=args.max_steps,
+                                  frame_callback=frame_callback)
+    finally:
+        if writer is not None:
+            writer.close()
+        with silenced_stdout():
+            env.close()
+    for episode, (reward, step_count) in enumerate(zip(rewards, steps)):
+        print(f"episode {episode}: reward {reward:.4f} steps {step_count}")
+    if args.episodes > 1:
+        scores = np.array(rewards)
+        print(f"{game.name} over {args.episodes} episodes ({mode}, seed {args.seed}): "
+              f"mean {scores.mean():.4f} std {scores.std():.4f} "
+              f"min {scores.min():.4f} max {scores.max():.4f}")
+    if writer is not None:
+        print(f"wrote {writer.frame_count} frames to {args.record}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
