@@ -14,12 +14,13 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import difflib
+import importlib
 import math
 import os
 import sys
 import types
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 ACTIVATIONS = ("tanh", "relu", "sigmoid", "passthru", "softmax")
 # How the network's output becomes env.step's action (see Game.action_mode).
@@ -235,6 +236,15 @@ def get_game(name: str) -> Game:
     import gymnasium
 
     register_all_envs()
+    if ":" in name:  # gymnasium's "package.module:EnvId-v0": the module registers the id when imported
+        module_name, env_name = name.split(":", 1)
+        try:
+            importlib.import_module(module_name)
+        except ImportError as error:
+            raise UnknownGameError(f"cannot import {module_name!r} for {name!r} ({error}): "
+                                   "check the module is on PYTHONPATH") from None
+        if env_name in gymnasium.registry:
+            return replace(game_from_env_id(env_name), name=name)
     if name in gymnasium.registry:
         return game_from_env_id(name)
     raise UnknownGameError(unknown_game_message(name))

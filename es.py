@@ -1,0 +1,705 @@
+"""Evolution strategies behind one ask/tell interface: CMA-ES, PEPG, OpenAI-ES, a simple GA.
+
+Every optimizer MAXIMISES fitness and is used the same way::
+
+    solver = es.PEPG(num_params, popsize=101, average_baseline=False, seed=1)
+    while True:
+        solutions = solver.ask()                      # (popsize, num_params), read-only
+        fitness_list = np.zeros(solver.popsize)
+        for i in range(solver.popsize):
+            fitness_list[i] = evaluate(solutions[i])
+        solver.tell(fitness_list)
+        result = solver.result()   # (best_params, best_fitness, generation_best_fitness, rms_stdev)
+        if result[1] > MY_REQUIRED_FITNESS:
+            break
+
+Common surface: ``num_params``, ``popsize``, ``generation``, ``ask()``, ``tell(fitness)``,
+``result()``, ``current_param()`` (the distribution mean; the best elite for the GA),
+``best_param()``, ``set_mu(params)``, ``rms_stdev()``, ``candidate(j)``, ``generation_seed``,
+``get_state()`` / ``set_state(state)`` and the module function ``restore(state)``.
+Optimizers are also plain picklable objects: ``pickle.loads(pickle.dumps(solver))``
+continues bit-identically.
+
+Determinism (for replicas on MPI ranks): all randomness comes from one private
+``numpy.random.Generator`` per optimizer, seeded by ``seed``; the global numpy state is
+never read or written.  ``ask()`` is a deterministic function of the optimizer state, so
+replicas built from the same arguments (or the same state) that are told the same fitness
+vectors stay bit-identical.  For PEPG, OpenES and SimpleGA each ``ask()`` draws a 64-bit
+``generation_seed`` and the random numbers of row j (or antithetic pair j) come from
+``numpy.random.SeedSequence([generation_seed, j])``, so ``candidate(j)`` rebuilds one row
+from the distribution state without computing the others.  CMA-ES samples through pycma
+(its mirrored / TPA-injected rows cannot be rebuilt one by one), so there every replica
+runs pycma's ask and ``candidate(j)`` returns the row cached by the last ``ask()``.
+
+Bad fitness values (NaN, +inf, -inf) are ranked below the worst finite value, with a
+``RuntimeWarning``; they never reach the distribution state and never become the best.
+
+Weight decay everywhere means ``adjusted = fitness - weight_decay * mean(x**2)`` (it pulls
+parameters towards zero).  PEPG and OpenES with ``rank_fitness`` apply it to the centred
+ranks, as estool does, so there the coefficient is on the rank scale [-0.5, 0.5].
+"""
+
+import copy
+import math
+import operator
+import warnings
+
+import numpy as np
+
+# Full covariance costs O(n^2) memory and about 0.25 s per generation at n=1000, popsize 256
+# on this machine (0.9 s at n=2000); above this size CMAES defaults to a diagonal covariance.
+CMA_FULL_COVARIANCE_MAX_PARAMS = 1000
+
+# Lower bound for PEPG's per-parameter sigma, so its log-likelihood terms stay finite.
+SIGMA_FLOOR = 1e-12
+
+STATE_FORMAT_VERSION = 1
+
+
+# ---------------------------------------------------------------- shared pieces
+
+def centered_ranks(fitness):
+    """Ranks mapped linearly onto [-0.5, 0.5] (worst -> -0.5, best -> 0.5); ties by position."""
+    fitness = np.asarray(fitness, dtype=np.float64)
+    ranks = np.empty(fitness.size, dtype=np.float64)
+    ranks[np.argsort(fitness, kind="stable")] = np.arange(fitness.size, dtype=np.float64)
+    return ranks / (fitness.size - 1) - 0.5
+
+
+def weight_decay_penalty(weight_decay, solutions):
+    """Per-row L2 penalty ``weight_decay * mean(x**2)``; subtract it from fitness."""
+    solutions = np.asarray(solutions, dtype=np.float64)
+    return weight_decay * np.mean(solutions * solutions, axis=1)
+
+
+def sanitize_fitness(fitness, popsize):
+    """Return (finite copy of fitness, mask of the originally finite rows).
+
+    Non-finite values are replaced by a value below every finite one, with a warning.
+    """
+    values = np.array(fitness, dtype=np.float64).reshape(-1)
+    if values.size != popsize:
+        raise ValueError(f"tell() expects {popsize} fitness values, got {values.size}")
+    finite = np.isfinite(values)
+    if finite.all():
+        return values, finite
+    bad_rows = np.flatnonzero(~finite)
+    warnings.warn(
+        f"{bad_rows.size} of {popsize} fitness values are NaN or infinite "
+        f"(rows {bad_rows[:8].tolist()}{'...' if bad_rows.size > 8 else ''}); "
+        "they are ranked as the worst", RuntimeWarning, stacklevel=3)
+    if finite.any():
+        lowest, highest = values[finite].min(), values[finite].max()
+        gap = highest - lowest if highest > lowest else max(abs(lowest), 1.0)
+        worst = max(lowest - gap, -np.finfo(np.float64).max)
+    else:
+        worst = 0.0  # nothing to learn from: every row looks the same
+    values[~finite] = worst
+    return values, finite
+
+
+class Adam:
+    """Adam ascent step (estool's betas: 0.99, 0.999); ``step`` returns the change to add."""
+
+    def __init__(self, num_params, beta1=0.99, beta2=0.999, epsilon=1e-8):
+        self.beta1, self.beta2, self.epsilon = beta1, beta2, epsilon
+        self.first_moment = np.zeros(num_params)
+        self.second_moment = np.zeros(num_params)
+        self.step_count = 0
+
+    def step(self, gradient, learning_rate):
+        self.step_count += 1
+        self.first_moment = self.beta1 * self.first_moment + (1.0 - self.beta1) * gradient
+        self.second_moment = (self.beta2 * self.second_moment
+                              + (1.0 - self.beta2) * gradient * gradient)
+        bias_corrected_rate = (learning_rate * math.sqrt(1.0 - self.beta2 ** self.step_count)
+                               / (1.0 - self.beta1 ** self.step_count))
+        denominator = np.sqrt(self.second_moment) + self.epsilon
+        return bias_corrected_rate * self.first_moment / denominator
+
+
+class SGD:
+    """Momentum SGD ascent step; ``step`` returns the change to add."""
+
+    def __init__(self, num_params, momentum=0.9):
+        self.momentum = momentum
+        self.velocity = np.zeros(num_params)
+
+    def step(self, gradient, learning_rate):
+        self.velocity = self.momentum * self.velocity + (1.0 - self.momentum) * gradient
+        return learning_rate * self.velocity
+
+
+def _make_step_rule(rule, num_params):
+    """'adam' (estool's betas), 'sgd' (momentum 0.9), or an object with ``step(gradient, lr)``."""
+    if rule == "adam":
+        return Adam(num_params)
+    if rule == "sgd":
+        return SGD(num_params)
+    if isinstance(rule, str) or not callable(getattr(rule, "step", None)):
+        raise ValueError(f"update_rule must be 'adam', 'sgd' or an Adam/SGD instance, got {rule!r}")
+    return copy.deepcopy(rule)
+
+
+def _row_generator(generation_seed, row):
+    """The random stream of one row (or antithetic pair) of one generation."""
+    return np.random.default_rng(np.random.SeedSequence([generation_seed, row]))
+
+
+def _standard_normal_rows(generation_seed, num_rows, num_params):
+    # One stream per row so any row can be rebuilt alone; measured at popsize 256 this costs
+    # about 2-3 ms per generation more than one block draw at n=100 and nothing at n>=1000.
+    noise = np.empty((num_rows, num_params))
+    for row in range(num_rows):
+        _row_generator(generation_seed, row).standard_normal(out=noise[row])
+    return noise
+
+
+# ---------------------------------------------------------------- argument checks
+
+def _require_int(name, value, minimum):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _require_real(name, value, low=None, high=None, low_open=False, high_open=False):
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    if low is not None and (value < low or (low_open and value == low)):
+        raise ValueError(f"{name} must be {'>' if low_open else '>='} {low}, got {value}")
+    if high is not None and (value > high or (high_open and value == high)):
+        raise ValueError(f"{name} must be {'<' if high_open else '<='} {high}, got {value}")
+    return value
+
+
+def _initial_mean(x0, num_params):
+    if x0 is None:
+        return np.zeros(num_params)
+    return _as_param_vector("x0", x0, num_params)
+
+
+def _as_param_vector(name, params, num_params):
+    vector = np.array(params, dtype=np.float64).reshape(-1)
+    if vector.size != num_params:
+        raise ValueError(f"{name} must have {num_params} values, got {vector.size}")
+    if not np.all(np.isfinite(vector)):
+        raise ValueError(f"{name} must be finite")
+    return vector
+
+
+def _resolve_seed(seed):
+    """An int seed as given, or fresh OS entropy recorded as an int (so a run can be redone)."""
+    if seed is None:
+        return int(np.random.SeedSequence().entropy)
+    return _require_int("seed", seed, 0)
+
+
+# ---------------------------------------------------------------- base class
+
+class EvolutionStrategy:
+    """Shared ask/tell bookkeeping: seeding, fitness checks, best tracking, state."""
+
+    def __init__(self, num_params, popsize, seed, weight_decay, forget_best, x0):
+        self.num_params = _require_int("num_params", num_params, 1)
+        self.popsize = _require_int("popsize", popsize, 2)
+        self.weight_decay = _require_real("weight_decay", weight_decay, low=0.0)
+        self.forget_best = bool(forget_best)
+        self.seed = _resolve_seed(seed)
+        self.generation = 0  # number of completed tell() calls
+        self.generation_seed = None
+        self._rng = np.random.default_rng(np.random.SeedSequence(self.seed))
+        self._solutions = None  # population of the pending ask(), None after tell()
+        self._noise = None
+        self.best_fitness = -math.inf
+        self.current_best_fitness = -math.inf
+        self._best_params = _initial_mean(x0, self.num_params)
+
+    # -- the ask/tell loop
+
+    def ask(self):
+        """Sample a new population, shape (popsize, num_params), read-only."""
+        self.generation_seed = int(self._rng.integers(0, 2 ** 64, dtype=np.uint64))
+        solutions, self._noise = self._sample(self.generation_seed)
+        solutions.setflags(write=False)
+        self._solutions = solutions
+        return solutions
+
+    def tell(self, fitness):
+        """Update the distribution from the fitness of every row of the last ask()."""
+        if self._solutions is None:
+            raise RuntimeError("tell() needs a population: call ask() first")
+        fitness, finite = sanitize_fitness(fitness, self.popsize)
+        self._record_best(fitness, finite)
+        self._update(fitness)
+        self.generation += 1
+        self._solutions = None
+        self._noise = None
+
+    def candidate(self, index):
+        """Row ``index`` of the last ask(), rebuilt from the state and ``generation_seed``."""
+        if self._solutions is None:
+            raise RuntimeError("candidate() needs a pending generation: call ask() first")
+        index = operator.index(index)
+        if not 0 <= index < self.popsize:
+            raise IndexError(f"candidate index {index} outside 0..{self.popsize - 1}")
+        return self._rebuild(index)
+
+    def result(self):
+        """(best_params, best_fitness, current_generation_best_fitness, rms_stdev), like estool."""
+        return (self.best_param(), self.best_fitness, self.current_best_fitness, self.rms_stdev())
+
+    def best_param(self):
+        """Best sample seen (raw fitness), or of the last generation when forget_best."""
+        return self._best_params.copy()
+
+    def set_mu(self, params):
+        """Move the search distribution's centre to ``params``; discards a pending ask()."""
+        self._set_center(_as_param_vector("params", params, self.num_params))
+        self._solutions = None
+        self._noise = None
+
+    # -- state
+
+    def get_state(self):
+        """A picklable snapshot of the complete state (a deep copy)."""
+        return {"optimizer": type(self).__name__, "format": STATE_FORMAT_VERSION,
+                "attributes": copy.deepcopy(vars(self))}
+
+    def set_state(self, state):
+        """Replace this optimizer's state by a ``get_state()`` snapshot of the same class."""
+        if state.get("format") != STATE_FORMAT_VERSION:
+            raise ValueError(f"unsupported optimizer state format {state.get('format')!r}")
+        if state.get("optimizer") != type(self).__name__:
+            raise ValueError(f"state is for {state.get('optimizer')}, not {type(self).__name__}")
+        vars(self).clear()
+        vars(self).update(copy.deepcopy(state["attributes"]))
+
+    # -- helpers for subclasses
+
+    def _record_best(self, fitness, finite):
+        if not finite.any():
+            self.current_best_fitness = -math.inf
+            return
+        best_row = int(np.argmax(np.where(finite, fitness, -np.inf)))
+        self.current_best_fitness = float(fitness[best_row])
+        if self.forget_best or self.current_best_fitness > self.best_fitness:
+            self.best_fitness = self.current_best_fitness
+            self._best_params = np.array(self._solutions[best_row])
+
+    def _penalised(self, fitness):
+        if self.weight_decay > 0:
+            return fitness - weight_decay_penalty(self.weight_decay, self._solutions)
+        return fitness
+
+    def _shaped(self, fitness):
+        """Rank-shaped (if rank_fitness) and then weight-decayed fitness, as estool."""
+        if self.rank_fitness:
+            fitness = centered_ranks(fitness)
+        return self._penalised(fitness)
+
+    def current_param(self):
+        raise NotImplementedError
+
+    def rms_stdev(self):
+        raise NotImplementedError
+
+    def _sample(self, generation_seed):
+        raise NotImplementedError
+
+    def _rebuild(self, index):
+        raise NotImplementedError
+
+    def _update(self, fitness):
+        raise NotImplementedError
+
+    def _set_center(self, params):
+        raise NotImplementedError
+
+
+# ---------------------------------------------------------------- CMA-ES (pycma wrapper)
+
+class _GeneratorNormal:
+    """pycma's ``randn(rows, cols)`` option, drawing from a private numpy Generator."""
+
+    def __init__(self, generator):
+        self.generator = generator
+
+    def __call__(self, rows, cols):
+        return self.generator.standard_normal((rows, cols))
+
+
+class CMAES(EvolutionStrategy):
+    """CMA-ES through pycma (``cma`` package), maximising fitness.
+
+    diagonal: None chooses full covariance for num_params <= CMA_FULL_COVARIANCE_MAX_PARAMS
+        (1000) and pycma's ``CMA_diagonal=True`` above; True/False forces it.
+    cma_options: extra pycma options, applied last (e.g. ``{'CMA_diagonal': 100}`` for 100
+        diagonal iterations first, or a limited-memory ``CMA_sampler``).
+    pycma is kept silent and writes no files; its noise comes from this optimizer's Generator.
+    """
+
+    def __init__(self, num_params, sigma_init=0.10, popsize=256, weight_decay=0.01, seed=None,
+                 x0=None, diagonal=None, forget_best=False, cma_options=None):
+        import cma  # imported here so the other optimizers work without pycma
+
+        super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
+        self.sigma_init = _require_real("sigma_init", sigma_init, low=0.0, low_open=True)
+        if diagonal is None:
+            diagonal = self.num_params > CMA_FULL_COVARIANCE_MAX_PARAMS
+        self.diagonal = bool(diagonal)
+        options = {
+            "popsize": self.popsize,
+            "CMA_diagonal": self.diagonal,
+            "randn": _GeneratorNormal(self._rng),
+            "seed": np.nan,             # NaN: pycma leaves numpy's global seed alone
+            "verbose": -9,
+            "verb_disp": 0,
+            "verb_log": 0,
+            "signals_filename": "",     # pycma would otherwise poll ./cma_signals.in
+        }
+        options.update(cma_options or {})
+        self._es = cma.CMAEvolutionStrategy(_initial_mean(x0, self.num_params),
+                                            self.sigma_init, options)
+
+    def ask(self):
+        """Sample popsize rows through pycma (read-only array)."""
+        solutions = np.array(self._es.ask(), dtype=np.float64)
+        solutions.setflags(write=False)
+        self._solutions = solutions
+        return solutions
+
+    def _rebuild(self, index):
+        return self._solutions[index].copy()
+
+    def _update(self, fitness):
+        adjusted = self._penalised(fitness)
+        self._es.tell(list(self._solutions), (-adjusted).tolist())  # pycma minimises
+
+    def current_param(self):
+        """The distribution mean."""
+        return np.array(self._es.mean, dtype=np.float64)
+
+    def _set_center(self, params):
+        self._es.mean = params.copy()
+
+    def rms_stdev(self):
+        """Root mean square of the per-coordinate standard deviations."""
+        stds = np.asarray(self._es.result.stds, dtype=np.float64)
+        return float(np.sqrt(np.mean(stds * stds)))
+
+
+# ---------------------------------------------------------------- OpenAI-ES
+
+class OpenES(EvolutionStrategy):
+    """OpenAI-ES (Salimans et al. 2017): isotropic Gaussian of fixed or decaying sigma, mean
+    moved by Adam (or SGD) along the normalised-fitness gradient estimate.
+
+    Defaults are estool's class defaults; ``make_optimizer('openes', ...)`` uses its train.py
+    values.  antithetic=True needs an even popsize (row k and row k + popsize/2 mirror).
+    """
+
+    def __init__(self, num_params, sigma_init=0.10, sigma_decay=0.999, sigma_limit=0.01,
+                 learning_rate=0.01, learning_rate_decay=0.9999, learning_rate_limit=0.001,
+                 popsize=256, antithetic=False, weight_decay=0.01, rank_fitness=True,
+                 forget_best=True, seed=None, x0=None, update_rule="adam"):
+        super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
+        self.sigma_init = _require_real("sigma_init", sigma_init, low=0.0, low_open=True)
+        self.sigma = self.sigma_init
+        self.sigma_decay = _require_real("sigma_decay", sigma_decay, 0.0, 1.0, low_open=True)
+        self.sigma_limit = _require_real("sigma_limit", sigma_limit, low=0.0)
+        self.learning_rate = _require_real("learning_rate", learning_rate, low=0.0, low_open=True)
+        self.learning_rate_decay = _require_real("learning_rate_decay", learning_rate_decay,
+                                                 0.0, 1.0, low_open=True)
+        self.learning_rate_limit = _require_real("learning_rate_limit", learning_rate_limit,
+                                                 low=0.0)
+        self.antithetic = bool(antithetic)
+        if self.antithetic and self.popsize % 2:
+            raise ValueError(f"antithetic sampling needs an even popsize, got {self.popsize}")
+        self.rank_fitness = bool(rank_fitness)
+        self.mu = _initial_mean(x0, self.num_params)
+        self._step_rule = _make_step_rule(update_rule, self.num_params)
+
+    def _num_streams(self):
+        return self.popsize // 2 if self.antithetic else self.popsize
+
+    def _sample(self, generation_seed):
+        noise = _standard_normal_rows(generation_seed, self._num_streams(), self.num_params)
+        if self.antithetic:
+            noise = np.concatenate([noise, -noise])
+        return self.mu + self.sigma * noise, noise
+
+    def _rebuild(self, index):
+        stream = index % self._num_streams()
+        noise = _row_generator(self.generation_seed, stream).standard_normal(self.num_params)
+        if index != stream:
+            noise = -noise
+        return self.mu + self.sigma * noise
+
+    def _update(self, fitness):
+        shaped = self._shaped(fitness)
+        spread = shaped.std()
+        if spread > 0:  # all-equal fitness carries no direction
+            normalised = (shaped - shaped.mean()) / spread
+            gradient = self._noise.T @ normalised / (self.popsize * self.sigma)
+            self.mu = self.mu + self._step_rule.step(gradient, self.learning_rate)
+        if self.sigma > self.sigma_limit:
+            self.sigma *= self.sigma_decay
+        if self.learning_rate > self.learning_rate_limit:
+            self.learning_rate *= self.learning_rate_decay
+
+    def current_param(self):
+        """The distribution mean."""
+        return self.mu.copy()
+
+    def _set_center(self, params):
+        self.mu = params.copy()
+
+    def rms_stdev(self):
+        return float(self.sigma)
+
+
+# ---------------------------------------------------------------- PEPG
+
+class PEPG(EvolutionStrategy):
+    """PEPG (Sehnke et al. 2010) as extended in estool: per-parameter sigma, symmetric
+    (antithetic) sampling, a baseline, sigma learning rate with a per-step change limit, Adam on
+    the mean, and an elite variant (elite_ratio > 0: the mean moves to the average of the best
+    rows instead of following the gradient; learning_rate is then unused).
+
+    average_baseline=True: popsize even, baseline = mean fitness.  False: popsize odd, row 0 is
+    the mean itself and its fitness is the baseline.  Rows then are [mean,] mean + eps_k for
+    k < popsize // 2, then mean - eps_k.  Defaults are estool's class defaults.
+    """
+
+    def __init__(self, num_params, sigma_init=0.10, sigma_alpha=0.20, sigma_decay=0.999,
+                 sigma_limit=0.01, sigma_max_change=0.2, learning_rate=0.01,
+                 learning_rate_decay=0.9999, learning_rate_limit=0.01, elite_ratio=0.0,
+                 popsize=256, average_baseline=True, weight_decay=0.01, rank_fitness=True,
+                 forget_best=True, seed=None, x0=None, update_rule="adam"):
+        super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
+        self.sigma_init = _require_real("sigma_init", sigma_init, low=0.0, low_open=True)
+        self.sigma_alpha = _require_real("sigma_alpha", sigma_alpha, low=0.0)
+        self.sigma_decay = _require_real("sigma_decay", sigma_decay, 0.0, 1.0, low_open=True)
+        self.sigma_limit = _require_real("sigma_limit", sigma_limit, low=0.0)
+        self.sigma_max_change = _require_real("sigma_max_change", sigma_max_change, 0.0, 1.0,
+                                              low_open=True, high_open=True)
+        self.learning_rate = _require_real("learning_rate", learning_rate, low=0.0, low_open=True)
+        self.learning_rate_decay = _require_real("learning_rate_decay", learning_rate_decay,
+                                                 0.0, 1.0, low_open=True)
+        self.learning_rate_limit = _require_real("learning_rate_limit", learning_rate_limit,
+                                                 low=0.0)
+        self.average_baseline = bool(average_baseline)
+        if self.average_baseline and self.popsize % 2:
+            raise ValueError(f"PEPG with average_baseline=True needs an even popsize, "
+                             f"got {self.popsize}")
+        if not self.average_baseline and (self.popsize % 2 == 0 or self.popsize < 3):
+            raise ValueError(f"PEPG with average_baseline=False needs an odd popsize >= 3 "
+                             f"(row 0 is the mean), got {self.popsize}")
+        self.batch_size = self.popsize // 2  # number of antithetic pairs
+        self.elite_ratio = _require_real("elite_ratio", elite_ratio, 0.0, 1.0)
+        self.elite_popsize = int(2 * self.batch_size * self.elite_ratio)
+        if self.elite_ratio > 0 and self.elite_popsize < 1:
+            raise ValueError(f"elite_ratio {self.elite_ratio} keeps no row of {self.popsize}")
+        self.rank_fitness = bool(rank_fitness)
+        self.mu = _initial_mean(x0, self.num_params)
+        self.sigma = np.full(self.num_params, self.sigma_init)
+        self._step_rule = _make_step_rule(update_rule, self.num_params)
+
+    def _row_offset(self):
+        return 0 if self.average_baseline else 1
+
+    def _sample(self, generation_seed):
+        noise = _standard_normal_rows(generation_seed, self.batch_size, self.num_params)
+        epsilon = noise * self.sigma
+        parts = [self.mu + epsilon, self.mu - epsilon]
+        if not self.average_baseline:
+            parts.insert(0, self.mu[np.newaxis, :])
+        return np.concatenate(parts), epsilon
+
+    def _rebuild(self, index):
+        pair_row = index - self._row_offset()
+        if pair_row < 0:
+            return self.mu.copy()
+        pair = pair_row % self.batch_size
+        noise = _row_generator(self.generation_seed, pair).standard_normal(self.num_params)
+        epsilon = noise * self.sigma
+        return self.mu + epsilon if pair_row < self.batch_size else self.mu - epsilon
+
+    def _update(self, fitness):
+        shaped = self._shaped(fitness)
+        if self.average_baseline:
+            baseline, pair_fitness = shaped.mean(), shaped
+        else:
+            baseline, pair_fitness = shaped[0], shaped[1:]
+        plus, minus = pair_fitness[:self.batch_size], pair_fitness[self.batch_size:]
+        epsilon = self._noise
+        scale = 1.0 if self.rank_fitness else pair_fitness.std()
+
+        if self.elite_popsize > 0:
+            elite_rows = np.argsort(-pair_fitness, kind="stable")[:self.elite_popsize]
+            self.mu = self.mu + np.concatenate([epsilon, -epsilon])[elite_rows].mean(axis=0)
+        elif scale > 0:
+            gradient = (plus - minus) @ epsilon / (2 * self.batch_size * scale)
+            self.mu = self.mu + self._step_rule.step(gradient, self.learning_rate)
+
+        if self.sigma_alpha > 0 and scale > 0:
+            sigma = self.sigma
+            log_likelihood_grad = (epsilon * epsilon - sigma * sigma) / sigma
+            advantage = (plus + minus) / 2.0 - baseline
+            sigma_gradient = advantage @ log_likelihood_grad / (2 * self.batch_size * scale)
+            max_change = self.sigma_max_change * sigma
+            change = np.clip(self.sigma_alpha * sigma_gradient, -max_change, max_change)
+            self.sigma = np.maximum(sigma + change, SIGMA_FLOOR)
+        if self.sigma_decay < 1:
+            self.sigma = np.where(self.sigma > self.sigma_limit,
+                                  self.sigma * self.sigma_decay, self.sigma)
+        if self.learning_rate_decay < 1 and self.learning_rate > self.learning_rate_limit:
+            self.learning_rate *= self.learning_rate_decay
+
+    def current_param(self):
+        """The distribution mean."""
+        return self.mu.copy()
+
+    def _set_center(self, params):
+        self.mu = params.copy()
+
+    def rms_stdev(self):
+        return float(np.sqrt(np.mean(self.sigma * self.sigma)))
+
+
+# ---------------------------------------------------------------- simple GA
+
+class SimpleGA(EvolutionStrategy):
+    """Elitist GA: the best ``elite_ratio`` of (this generation + previous elites) survive; a
+    child takes each parameter from one of two random elites (coin toss) plus Gaussian noise.
+
+    forget_best=True drops the previous elites at each selection.  The first population is
+    x0 (zeros) plus noise.  Defaults are estool's class defaults.
+    """
+
+    def __init__(self, num_params, sigma_init=0.10, sigma_decay=0.999, sigma_limit=0.01,
+                 popsize=256, elite_ratio=0.1, forget_best=False, weight_decay=0.01, seed=None,
+                 x0=None):
+        super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
+        self.sigma_init = _require_real("sigma_init", sigma_init, low=0.0, low_open=True)
+        self.sigma = self.sigma_init
+        self.sigma_decay = _require_real("sigma_decay", sigma_decay, 0.0, 1.0, low_open=True)
+        self.sigma_limit = _require_real("sigma_limit", sigma_limit, low=0.0)
+        self.elite_ratio = _require_real("elite_ratio", elite_ratio, 0.0, 1.0, low_open=True)
+        self.elite_popsize = int(self.popsize * self.elite_ratio)
+        if self.elite_popsize < 1:
+            raise ValueError(f"elite_ratio {self.elite_ratio} keeps no member of a population "
+                             f"of {self.popsize}")
+        self.elite_params = np.tile(_initial_mean(x0, self.num_params), (self.elite_popsize, 1))
+        self.elite_fitness = None  # unknown until the first tell(), or after set_mu()
+
+    def _row_randomness(self, generation_seed, row):
+        generator = _row_generator(generation_seed, row)
+        parents = generator.integers(0, self.elite_popsize, size=2)
+        take_second = generator.random(self.num_params) < 0.5
+        noise = generator.standard_normal(self.num_params)
+        return parents, take_second, noise
+
+    def _child(self, parents, take_second, noise):
+        first, second = self.elite_params[parents[..., 0]], self.elite_params[parents[..., 1]]
+        return np.where(take_second, second, first) + self.sigma * noise
+
+    def _sample(self, generation_seed):
+        parents = np.empty((self.popsize, 2), dtype=np.int64)
+        take_second = np.empty((self.popsize, self.num_params), dtype=bool)
+        noise = np.empty((self.popsize, self.num_params))
+        for row in range(self.popsize):
+            parents[row], take_second[row], noise[row] = self._row_randomness(generation_seed, row)
+        return self._child(parents, take_second, noise), None
+
+    def _rebuild(self, index):
+        return self._child(*self._row_randomness(self.generation_seed, index))
+
+    def _update(self, fitness):
+        adjusted = self._penalised(fitness)
+        if self.forget_best or self.elite_fitness is None:
+            pool_fitness, pool_params = adjusted, self._solutions
+        else:
+            pool_fitness = np.concatenate([adjusted, self.elite_fitness])
+            pool_params = np.concatenate([self._solutions, self.elite_params])
+        survivors = np.argsort(-pool_fitness, kind="stable")[:self.elite_popsize]
+        self.elite_fitness = pool_fitness[survivors]
+        self.elite_params = np.array(pool_params[survivors])
+        if self.sigma > self.sigma_limit:
+            self.sigma *= self.sigma_decay
+
+    def current_param(self):
+        """The best elite."""
+        return self.elite_params[0].copy()
+
+    def _set_center(self, params):
+        self.elite_params = np.tile(params, (self.elite_popsize, 1))
+        self.elite_fitness = None
+
+    def rms_stdev(self):
+        return float(self.sigma)
+
+
+# ---------------------------------------------------------------- construction helpers
+
+OPTIMIZER_CLASSES = (CMAES, PEPG, OpenES, SimpleGA)
+
+OPTIMIZER_NAMES = ("cma", "pepg", "ses", "openes", "ga")
+
+
+def restore(state):
+    """Build an optimizer from a ``get_state()`` snapshot, without calling its constructor."""
+    for optimizer_class in OPTIMIZER_CLASSES:
+        if optimizer_class.__name__ == state.get("optimizer"):
+            optimizer = optimizer_class.__new__(optimizer_class)
+            optimizer.set_state(state)
+            return optimizer
+    raise ValueError(f"unknown optimizer in state: {state.get('optimizer')!r}")
+
+
+def make_optimizer(name, num_params, popsize, sigma_init=0.10, seed=None, weight_decay=None,
+                   **options):
+    """Build an optimizer by estool's short name, with estool's train.py settings.
+
+    name: 'cma' | 'pepg' | 'ses' | 'openes' | 'ga'.  ``options`` override any preset below.
+      cma:    CMAES, weight_decay 0.01 (estool's class default; train.py passed none).
+      pepg:   PEPG, sigma_decay 0.999, sigma_alpha 0.2, sigma_limit 0.02, learning_rate 0.01,
+              learning_rate_decay 1.0, learning_rate_limit 0.01, weight_decay 0.005,
+              average_baseline True (even popsize), rank_fitness True.
+      ses:    PEPG elite variant: sigma_decay 0.999, sigma_alpha 0.2, sigma_limit 0.02,
+              elite_ratio 0.1, weight_decay 0.005 (estool's train.py uses 0.1, not 0.2).
+      openes: OpenES, sigma_decay 0.999, sigma_limit 0.02, learning_rate 0.01,
+              learning_rate_decay 1.0, learning_rate_limit 0.01, antithetic True (even
+              popsize), weight_decay 0.005, rank_fitness True.
+      ga:     SimpleGA, sigma_decay 0.999, sigma_limit 0.02, elite_ratio 0.1,
+              weight_decay 0.005.
+    sigma_init defaults to estool's 0.10.
+    """
+    presets = {
+        "cma": (CMAES, {"weight_decay": 0.01}),
+        "pepg": (PEPG, {"sigma_decay": 0.999, "sigma_alpha": 0.20, "sigma_limit": 0.02,
+                        "learning_rate": 0.01, "learning_rate_decay": 1.0,
+                        "learning_rate_limit": 0.01, "weight_decay": 0.005}),
+        "ses": (PEPG, {"sigma_decay": 0.999, "sigma_alpha": 0.20, "sigma_limit": 0.02,
+                       "elite_ratio": 0.1, "weight_decay": 0.005}),
+        "openes": (OpenES, {"sigma_decay": 0.999, "sigma_limit": 0.02, "learning_rate": 0.01,
+                            "learning_rate_decay": 1.0, "learning_rate_limit": 0.01,
+                            "antithetic": True, "weight_decay": 0.005}),
+        "ga": (SimpleGA, {"sigma_decay": 0.999, "sigma_limit": 0.02, "elite_ratio": 0.1,
+                          "weight_decay": 0.005}),
+    }
+    if name not in presets:
+        raise ValueError(f"unknown optimizer {name!r}; choose one of {', '.join(OPTIMIZER_NAMES)}")
+    optimizer_class, settings = presets[name]
+    settings = dict(settings, sigma_init=sigma_init, seed=seed, popsize=popsize)
+    if weight_decay is not None:
+        settings["weight_decay"] = weight_decay
+    settings.update(options)
+    return optimizer_class(num_params, **settings)

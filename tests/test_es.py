@@ -1,0 +1,334 @@
+"""Tests of es.py: every optimizer solves a sphere, restores bit-identically, is seeded, survives
+bad fitness, rebuilds candidates by index, moves with set_mu and decays weights."""
+
+import os
+import pickle
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import es  # noqa: E402
+
+OPTIMUM = 3.0
+NUM_PARAMS = 10
+
+
+def sphere_fitness(x):
+    """Maximum 0 at x = OPTIMUM in every coordinate."""
+    return -float(np.sum((np.asarray(x) - OPTIMUM) ** 2))
+
+
+def population_fitness(solutions):
+    return np.array([sphere_fitness(x) for x in solutions])
+
+
+# Small, fast configurations; every one is a different code path worth covering.
+FACTORIES = {
+    "cma": lambda seed=1, **kw: es.CMAES(NUM_PARAMS, sigma_init=1.0, popsize=16, weight_decay=0.0,
+                                         seed=seed, **kw),
+    "pepg": lambda seed=1, **kw: es.PEPG(NUM_PARAMS, sigma_init=1.0, popsize=33,
+                                         average_baseline=False, rank_fitness=False,
+                                         learning_rate=0.1, weight_decay=0.0, forget_best=False,
+                                         update_rule=es.Adam(NUM_PARAMS, beta1=0.9), seed=seed,
+                                         **kw),
+    "ses": lambda seed=1, **kw: es.PEPG(NUM_PARAMS, sigma_init=1.0, popsize=32, elite_ratio=0.2,
+                                        sigma_decay=0.98, sigma_limit=1e-6, weight_decay=0.0,
+                                        forget_best=False, seed=seed, **kw),
+    "openes": lambda seed=1, **kw: es.OpenES(NUM_PARAMS, sigma_init=1.0, popsize=32,
+                                             antithetic=True, learning_rate=0.2,
+                                             learning_rate_decay=0.98, learning_rate_limit=1e-6,
+                                             sigma_decay=0.98, sigma_limit=1e-4,
+                                             weight_decay=0.0, forget_best=False, seed=seed,
+                                             **kw),
+    "openes_plain": lambda seed=1, **kw: es.OpenES(NUM_PARAMS, sigma_init=0.5, popsize=20,
+                                                   weight_decay=0.0, seed=seed, **kw),
+    "ga": lambda seed=1, **kw: es.SimpleGA(NUM_PARAMS, sigma_init=1.0, popsize=32,
+                                           sigma_decay=0.97, sigma_limit=1e-6, weight_decay=0.0,
+                                           seed=seed, **kw),
+}
+SOLVING = ["cma", "pepg", "ses", "openes", "ga"]
+
+
+def run_generations(solver, num_generations, fitness_fn=population_fitness):
+    for _ in range(num_generations):
+        solver.tell(fitness_fn(solver.ask()))
+    return solver
+
+
+@pytest.mark.parametrize("name,tolerance", [("cma", 1e-6), ("pepg", 1e-3), ("ses", 1e-3),
+                                            ("openes", 1e-2), ("ga", 1e-3)])
+def test_solves_sphere(name, tolerance):
+    solver = run_generations(FACTORIES[name](), 300)
+    best_params, best_fitness, generation_best, rms_stdev = solver.result()
+    assert np.max(np.abs(best_params - OPTIMUM)) < tolerance
+    assert np.max(np.abs(solver.current_param() - OPTIMUM)) < 10 * tolerance
+    assert best_fitness >= generation_best
+    assert best_fitness == pytest.approx(sphere_fitness(best_params))
+    assert np.isfinite(rms_stdev) and rms_stdev > 0
+
+
+def test_article_loop_runs_unchanged():
+    for solver in (es.CMAES(NUM_PARAMS, sigma_init=1.0, popsize=16, seed=0),
+                   es.PEPG(NUM_PARAMS, sigma_init=1.0, popsize=32, elite_ratio=0.2, seed=0),
+                   es.OpenES(NUM_PARAMS, sigma_init=1.0, popsize=32, learning_rate=0.1, seed=0),
+                   es.SimpleGA(NUM_PARAMS, sigma_init=1.0, popsize=32, seed=0)):
+        required_fitness = -1.0
+        generation = 0
+        while True:
+            solutions = solver.ask()
+            fitness_list = np.zeros(solver.popsize)
+            for i in range(solver.popsize):
+                fitness_list[i] = sphere_fitness(solutions[i])
+            solver.tell(fitness_list)
+            result = solver.result()
+            if result[1] > required_fitness:
+                break
+            generation += 1
+            assert generation < 2000, f"{type(solver).__name__} did not reach the target"
+        assert solutions.shape == (solver.popsize, solver.num_params)
+        assert len(result) == 4
+
+
+def assert_same_future(first, second, num_generations=4):
+    for _ in range(num_generations):
+        first_solutions, second_solutions = first.ask(), second.ask()
+        assert np.array_equal(first_solutions, second_solutions)
+        fitness = population_fitness(first_solutions)
+        first.tell(fitness)
+        second.tell(fitness)
+        for a, b in zip(first.result(), second.result()):
+            assert np.array_equal(a, b)
+        assert np.array_equal(first.current_param(), second.current_param())
+
+
+@pytest.mark.parametrize("name", sorted(FACTORIES))
+def test_pickle_and_state_restore_continue_bit_identically(name):
+    solver = run_generations(FACTORIES[name](), 5)
+    pickled = pickle.loads(pickle.dumps(solver))
+    from_state = es.restore(pickle.loads(pickle.dumps(solver.get_state())))
+    into_existing = FACTORIES[name](seed=99)
+    into_existing.set_state(solver.get_state())
+    for twin in (pickled, from_state, into_existing):
+        assert type(twin) is type(solver)
+    snapshot = solver.get_state()
+    assert_same_future(solver, pickled)
+    solver.set_state(snapshot)
+    assert_same_future(solver, from_state)
+    solver.set_state(snapshot)
+    assert_same_future(solver, into_existing)
+
+
+@pytest.mark.parametrize("name", sorted(FACTORIES))
+def test_restore_between_ask_and_tell(name):
+    solver = run_generations(FACTORIES[name](), 3)
+    solutions = solver.ask()
+    twin = pickle.loads(pickle.dumps(solver))
+    fitness = population_fitness(solutions)
+    solver.tell(fitness)
+    twin.tell(fitness)
+    assert_same_future(solver, twin)
+
+
+@pytest.mark.parametrize("name", sorted(FACTORIES))
+def test_seeded_reproducibility_and_independence(name):
+    first, same_seed, other_seed = (FACTORIES[name](seed=7), FACTORIES[name](seed=7),
+                                    FACTORIES[name](seed=8))
+    # Interleaved use and reseeding numpy's global state must not couple the replicas.
+    run_generations(first, 3)
+    np.random.seed(12345)
+    run_generations(other_seed, 2)
+    run_generations(same_seed, 3)
+    assert_same_future(first, same_seed)
+    assert not np.array_equal(first.ask(), other_seed.ask())
+    # ... and the optimizers never draw from (or reseed) the global state.
+    np.random.seed(1)
+    run_generations(FACTORIES[name](seed=0), 2)
+    assert np.array_equal(np.random.get_state()[1], np.random.RandomState(1).get_state()[1])
+
+
+@pytest.mark.parametrize("name", sorted(FACTORIES))
+def test_bad_fitness_ranks_worst_and_state_stays_finite(name):
+    solver = run_generations(FACTORIES[name](), 3)
+    for bad_value in (np.nan, np.inf, -np.inf):
+        solutions = solver.ask()
+        fitness = population_fitness(solutions)
+        fitness[[int(np.argmax(fitness)), 0]] = bad_value  # the best row turns bad: it must lose
+        with pytest.warns(RuntimeWarning, match="NaN or infinite"):
+            solver.tell(fitness)
+        assert solver.result()[2] == np.max(fitness[np.isfinite(fitness)])
+        assert np.isfinite(solver.result()[1])
+        assert np.all(np.isfinite(solver.current_param()))
+        assert np.isfinite(solver.rms_stdev())
+    solver.ask()
+    with pytest.warns(RuntimeWarning):
+        solver.tell(np.full(solver.popsize, np.nan))
+    assert np.all(np.isfinite(solver.current_param())) and np.isfinite(solver.rms_stdev())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        run_generations(solver, 2)
+    assert np.all(np.isfinite(solver.ask()))
+
+
+def test_sanitize_fitness_puts_bad_values_below_the_worst():
+    with pytest.warns(RuntimeWarning):
+        cleaned, finite = es.sanitize_fitness([1.0, np.nan, -2.0, np.inf, -np.inf], 5)
+    assert finite.tolist() == [True, False, True, False, False]
+    assert np.all(np.isfinite(cleaned))
+    assert np.all(cleaned[~finite] < cleaned[finite].min())
+    ranks = es.centered_ranks(cleaned)
+    assert ranks[2] == pytest.approx(0.25) and ranks[0] == pytest.approx(0.5)
+
+
+def test_ga_elites_exclude_bad_rows():
+    solver = es.SimpleGA(4, popsize=10, elite_ratio=0.3, seed=0, weight_decay=0.0)
+    solutions = solver.ask()
+    fitness = np.arange(10.0)
+    fitness[[7, 8, 9]] = [np.nan, np.inf, -np.inf]
+    with pytest.warns(RuntimeWarning):
+        solver.tell(fitness)
+    assert np.array_equal(solver.elite_params, solutions[[6, 5, 4]])
+    assert solver.result()[1] == 6.0
+
+
+@pytest.mark.parametrize("name", sorted(FACTORIES))
+def test_candidate_rebuilds_each_row(name):
+    solver = run_generations(FACTORIES[name](), 2)
+    solutions = solver.ask()
+    for index in range(solver.popsize):
+        assert np.array_equal(solver.candidate(index), solutions[index])
+    with pytest.raises(IndexError):
+        solver.candidate(solver.popsize)
+    solver.tell(population_fitness(solutions))
+    with pytest.raises(RuntimeError):
+        solver.candidate(0)
+
+
+def test_candidate_for_pepg_average_baseline_and_plain_openes():
+    for solver in (es.PEPG(6, popsize=8, seed=3), es.OpenES(6, popsize=7, seed=3),
+                   es.PEPG(6, popsize=9, average_baseline=False, seed=3)):
+        solutions = solver.ask()
+        rebuilt = np.array([solver.candidate(j) for j in range(solver.popsize)])
+        assert np.array_equal(rebuilt, solutions)
+
+
+def test_generation_seed_changes_each_ask():
+    solver = FACTORIES["pepg"]()
+    seeds = set()
+    for _ in range(3):
+        solver.tell(population_fitness(solver.ask()))
+        seeds.add(solver.generation_seed)
+    assert len(seeds) == 3
+
+
+@pytest.mark.parametrize("name", sorted(FACTORIES))
+def test_set_mu_moves_the_distribution(name):
+    solver = run_generations(FACTORIES[name](), 2)
+    target = np.linspace(-4.0, 4.0, NUM_PARAMS)
+    solver.set_mu(target)
+    assert np.allclose(solver.current_param(), target)
+    population_mean = solver.ask().mean(axis=0)
+    assert np.max(np.abs(population_mean - target)) < 2.0
+    with pytest.raises(ValueError):
+        solver.set_mu(np.zeros(NUM_PARAMS + 1))
+
+
+@pytest.mark.parametrize("name", sorted(FACTORIES))
+def test_weight_decay_pulls_towards_zero(name):
+    start = np.full(NUM_PARAMS, 2.0)
+    solver = FACTORIES[name](x0=start)
+    solver.weight_decay = 0.5
+
+    def flat(solutions):
+        return np.zeros(len(solutions))
+
+    run_generations(solver, 80, flat)
+    assert np.linalg.norm(solver.current_param()) < 0.75 * np.linalg.norm(start)
+    penalty = es.weight_decay_penalty(0.5, np.array([[1.0, -1.0], [0.0, 0.0]]))
+    assert penalty.tolist() == [0.5, 0.0]
+
+
+def test_result_and_best_param_before_and_after_tell():
+    solver = es.OpenES(3, popsize=4, seed=0, forget_best=False, rank_fitness=False)
+    best_params, best_fitness, _, _ = solver.result()
+    assert best_fitness == -np.inf and np.array_equal(best_params, np.zeros(3))
+    solutions = solver.ask()
+    solver.tell([1.0, 5.0, 2.0, 0.0])
+    assert np.array_equal(solver.best_param(), solutions[1]) and solver.result()[1] == 5.0
+    solver.ask()
+    solver.tell([0.0, 0.0, 0.0, 0.0])
+    assert solver.result()[1] == 5.0 and solver.result()[2] == 0.0
+
+
+def test_ask_returns_read_only_population():
+    solver = FACTORIES["openes"]()
+    solutions = solver.ask()
+    with pytest.raises(ValueError):
+        solutions[0, 0] = 1.0
+
+
+def test_cma_wrapper_options(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert es.CMAES(es.CMA_FULL_COVARIANCE_MAX_PARAMS, popsize=8, seed=0).diagonal is False
+    large = es.CMAES(es.CMA_FULL_COVARIANCE_MAX_PARAMS + 1, popsize=8, seed=0)
+    assert large.diagonal is True and large._es.opts["CMA_diagonal"] is True
+    forced = es.CMAES(20, popsize=8, seed=0, diagonal=True)
+    run_generations(forced, 3, lambda x: -np.sum(x * x, axis=1))
+    assert forced._es.opts["CMA_diagonal"] is True
+    assert os.listdir(tmp_path) == []  # pycma wrote no files
+
+
+def test_cma_maximises():
+    solver = es.CMAES(4, sigma_init=0.5, popsize=8, seed=0)
+    run_generations(solver, 40, lambda x: np.sum(x, axis=1) - np.sum(x * x, axis=1))
+    assert np.allclose(solver.current_param(), 0.5, atol=0.05)  # argmax of x - x^2
+
+
+@pytest.mark.parametrize("name", es.OPTIMIZER_NAMES)
+def test_make_optimizer_presets(name):
+    solver = es.make_optimizer(name, num_params=5, popsize=16, seed=0, weight_decay=0.0)
+    assert solver.num_params == 5 and solver.popsize == 16 and solver.weight_decay == 0.0
+    run_generations(solver, 2)
+    expected = {"cma": es.CMAES, "pepg": es.PEPG, "ses": es.PEPG, "openes": es.OpenES,
+                "ga": es.SimpleGA}[name]
+    assert type(solver) is expected
+    if name == "ses":
+        assert solver.elite_popsize > 0
+    if name == "openes":
+        assert solver.antithetic
+    overridden = es.make_optimizer(name, num_params=5, popsize=16, sigma_init=0.3)
+    assert overridden.sigma_init == 0.3
+
+
+@pytest.mark.parametrize("build,message", [
+    (lambda: es.OpenES(0), "num_params"),
+    (lambda: es.OpenES(3, popsize=1), "popsize"),
+    (lambda: es.PEPG(3, sigma_init=0.0), "sigma_init"),
+    (lambda: es.CMAES(3, sigma_init=-1.0), "sigma_init"),
+    (lambda: es.SimpleGA(3, sigma_init=float("nan")), "sigma_init"),
+    (lambda: es.OpenES(3, popsize=5, antithetic=True), "even popsize"),
+    (lambda: es.PEPG(3, popsize=5), "even popsize"),
+    (lambda: es.PEPG(3, popsize=6, average_baseline=False), "odd popsize"),
+    (lambda: es.SimpleGA(3, popsize=5, elite_ratio=0.1), "elite_ratio"),
+    (lambda: es.PEPG(3, sigma_max_change=1.5), "sigma_max_change"),
+    (lambda: es.OpenES(3, weight_decay=-0.1), "weight_decay"),
+    (lambda: es.OpenES(3, x0=[1.0, 2.0]), "x0"),
+    (lambda: es.OpenES(3, update_rule="rmsprop"), "update_rule"),
+    (lambda: es.make_optimizer("nes", 3, 8), "unknown optimizer"),
+])
+def test_invalid_arguments_raise_value_error(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()
+
+
+def test_tell_checks_its_input():
+    solver = es.OpenES(3, popsize=4, seed=0)
+    with pytest.raises(RuntimeError, match="ask"):
+        solver.tell(np.zeros(4))
+    solver.ask()
+    with pytest.raises(ValueError, match="4 fitness values"):
+        solver.tell(np.zeros(3))
+    with pytest.raises(ValueError, match="state is for"):
+        es.PEPG(3, popsize=4).set_state(solver.get_state())
