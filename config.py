@@ -194,21 +194,26 @@ GAMES: Mapping[str, Game] = _build_registry()
 
 
 @contextlib.contextmanager
-def silenced_stdout() -> Iterator[None]:
-    """Send file descriptor 1 to /dev/null, so C-level prints (pybullet's argv[0]=) don't reach stdout."""
+def silenced_stdout(descriptors: tuple[int, ...] = (1,)) -> Iterator[None]:
+    """Send file descriptor 1 (or the ones given) to /dev/null, so C-level prints such as
+    pybullet's argv[0]= on stdout and its build-time banner on stderr don't reach the terminal."""
     sys.stdout.flush()
-    saved_fd = os.dup(1)
+    sys.stderr.flush()
+    saved = {descriptor: os.dup(descriptor) for descriptor in descriptors}
     devnull_fd = os.open(os.devnull, os.O_WRONLY)
     try:
-        os.dup2(devnull_fd, 1)
+        for descriptor in descriptors:
+            os.dup2(devnull_fd, descriptor)
         yield
     finally:
-        # C stdio may still hold buffered text meant for the silenced descriptor.
+        # C stdio may still hold buffered text meant for the silenced descriptors.
         with contextlib.suppress(Exception):
             ctypes.CDLL(None).fflush(None)
         sys.stdout.flush()
-        os.dup2(saved_fd, 1)
-        os.close(saved_fd)
+        sys.stderr.flush()
+        for descriptor, saved_fd in saved.items():
+            os.dup2(saved_fd, descriptor)
+            os.close(saved_fd)
         os.close(devnull_fd)
 
 

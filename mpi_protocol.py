@@ -45,6 +45,7 @@ class Result:
     evaluation: bool
     episode_rewards: np.ndarray
     steps: int
+    rollout_s: float
 
 
 @dataclass

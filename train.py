@@ -301,6 +301,9 @@ class GenerationSummary:
     episode_cap: int
     eval_rewards: Optional[np.ndarray]
     duration_s: float
+    rollout_s: float
+    optimizer_s: float
+    num_workers: int
 
 
 def summarise(settings, evolution, results):
@@ -325,7 +328,8 @@ class RunRecord:
     """The master's account of a run: rows for log/ and the checkpoint that restores it."""
 
     HISTORY_COLUMNS = ("generation", "elapsed_s", "fitness_mean", "fitness_min", "fitness_max", "fitness_std",
-                       "sigma", "steps", "steps_per_s", "episode_cap", "eval_score", "best_eval_score")
+                       "sigma", "steps", "steps_per_s", "episode_cap", "eval_score", "best_eval_score",
+                       "duration_s", "optimizer_s", "worker_busy")
     EVALUATION_COLUMNS = ("generation", "elapsed_s", "eval_score", "eval_std", "eval_min", "eval_max",
                           "episodes", "best_eval_score", "best_eval_generation")
 
@@ -361,7 +365,8 @@ class RunRecord:
             summary.generation, elapsed_s, float(np.mean(fitness)), float(np.min(fitness)),
             float(np.max(fitness)), float(np.std(fitness)), float(evolution.optimizer.rms_stdev()),
             summary.steps, summary.steps / max(summary.duration_s, 1e-9), summary.episode_cap,
-            eval_score, evolution.best_eval_score])
+            eval_score, evolution.best_eval_score, summary.duration_s, summary.optimizer_s,
+            summary.rollout_s / (summary.num_workers * max(summary.duration_s, 1e-9))])
 
     def save(self, evolution, elapsed_s):
         """Checkpoint first: it alone restores a run, and every JSON can be rebuilt from it."""
@@ -454,7 +459,9 @@ def run_master(channel, settings, game):
     while reason is None:
         generation_started_at = time.monotonic()
         dispatcher.start(plan_jobs(settings, evolution))
+        ask_started_at = time.monotonic()
         evolution.candidates()  # ask the master's replica while the workers roll out
+        ask_s = time.monotonic() - ask_started_at
         if pending_summary is not None:  # record the previous generation while the workers roll out
             finish_generation(settings, record, evolution, pending_summary, started_at, recent_durations_s)
             pending_summary = None
@@ -469,10 +476,15 @@ def run_master(channel, settings, game):
         for rank in worker_ranks:
             channel.send(conclude, rank)
         generation = evolution.generation
+        optimizer_started_at = time.monotonic()
         evolution.conclude(fitness, eval_score, episode_cap, settings.retrain)
-        duration_s = time.monotonic() - generation_started_at
+        finished_at = time.monotonic()
+        duration_s = finished_at - generation_started_at
         recent_durations_s.append(duration_s)
-        pending_summary = GenerationSummary(generation, fitness, steps, episode_cap, eval_rewards, duration_s)
+        pending_summary = GenerationSummary(
+            generation, fitness, steps, episode_cap, eval_rewards, duration_s,
+            rollout_s=sum(result.rollout_s for result in results),
+            optimizer_s=finished_at - optimizer_started_at + ask_s, num_workers=len(worker_ranks))
         reason = stop_reason(settings, evolution, eval_score, time.monotonic() - started_at)
     if pending_summary is not None:
         finish_generation(settings, record, evolution, pending_summary, started_at, recent_durations_s)
@@ -504,17 +516,18 @@ def run_worker(channel):
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, signal.SIG_IGN)  # the master decides when to stop and tells us
 
-    import model
-
     _, start = channel.receive(mpi_protocol.MASTER_RANK)
     if isinstance(start, mpi_protocol.Stop):
         channel.send(mpi_protocol.Stop("stopped"), mpi_protocol.MASTER_RANK)
         channel.flush()
         return 0
     settings, evolution = start.settings, start.evolution
-    game = config.get_game(settings.game)
-    policy = model.make_model(game)
-    env = model.make_env(game)
+    with config.silenced_stdout(descriptors=(2,)):  # pybullet's build-time banner, once per rank
+        import model
+
+        game = config.get_game(settings.game)
+        policy = model.make_model(game)
+        env = model.make_env(game)
     inbox = collections.deque()
     while True:
         # Read everything that has arrived, so a Stop behind queued jobs is seen before they run.
@@ -545,6 +558,7 @@ def run_worker(channel):
 def run_job(rank, settings, evolution, policy, env, job):
     import model
 
+    started_at = time.perf_counter()
     try:
         policy.set_model_params(evolution.params_for(job))
         rewards, steps = model.simulate(policy, env, num_episode=job.num_episode, seed=job.seed,
@@ -555,8 +569,8 @@ def run_job(rank, settings, evolution, policy, env, job):
                            % (rank, settings.game, job.generation,
                               "evaluation episode" if job.evaluation else "candidate", job.index,
                               "s" if job.num_episode > 1 else "", seeds, type(error).__name__, error)) from error
-    return mpi_protocol.Result(job.generation, job.index, job.evaluation,
-                               np.asarray(rewards, dtype=np.float64), int(np.sum(steps)))
+    return mpi_protocol.Result(job.generation, job.index, job.evaluation, np.asarray(rewards, dtype=np.float64),
+                               int(np.sum(steps)), time.perf_counter() - started_at)
 
 
 class RolloutError(RuntimeError):

@@ -1,0 +1,63 @@
+"""Parallel efficiency and overhead of train.py, measured from real runs' hist.json.
+
+    python bench/scaling.py                      # bullet_ant: 1 vs 2 workers; racecar and ant overhead
+    python bench/scaling.py --generations 6 --games bullet_ant
+
+For each game it trains the same population (16) with 1 worker and with 2 workers and prints
+the generation throughput of each and their ratio (the issue asks for at least 1.8x on 2 cores).
+From the 2-worker run it prints the share of a generation that is not rollout work: the
+master's optimizer time and the workers' idle time (optimizer replicas, messages, the tail
+of a generation). Generation 0 (environment start-up) is left out.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def train(game, num_worker, num_worker_trial, generations, log_dir, extra=()):
+    command = [sys.executable, os.path.join(ROOT, "train.py"), game, "-o", "cma", "-n", str(num_worker),
+               "-t", str(num_worker_trial), "--generations", str(generations), "--eval_steps", "1000000",
+               "--log_dir", log_dir, "--fresh"] + list(extra)
+    subprocess.run(command, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+    name = "%s.cma.1.%d" % (game, num_worker * num_worker_trial)
+    with open(os.path.join(log_dir, name + ".hist.json")) as stream:
+        history = json.load(stream)
+    columns = history["columns"]
+    rows = history["rows"][1:]
+    return {column: np.array([row[columns.index(column)] for row in rows], dtype=float)
+            for column in ("duration_s", "optimizer_s", "worker_busy", "steps")}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--games", nargs="+", default=["bullet_ant", "bullet_racecar"])
+    parser.add_argument("--generations", type=int, default=8)
+    parser.add_argument("--population", type=int, default=16)
+    args = parser.parse_args()
+    print("%-16s %8s %12s %12s %10s %12s %12s" % ("game", "workers", "s/generation", "steps/s", "speed-up",
+                                                 "optimizer %", "not rollout %"))
+    for game in args.games:
+        with tempfile.TemporaryDirectory() as log_dir:
+            one = train(game, 1, args.population, args.generations, os.path.join(log_dir, "one"))
+            two = train(game, 2, args.population // 2, args.generations, os.path.join(log_dir, "two"))
+        for workers, run in ((1, one), (2, two)):
+            seconds = float(np.median(run["duration_s"]))
+            steps_per_s = float(np.sum(run["steps"]) / np.sum(run["duration_s"]))
+            speed_up = float(np.median(one["duration_s"]) / seconds)
+            optimizer_share = 100 * float(np.sum(run["optimizer_s"]) / np.sum(run["duration_s"]))
+            idle_share = 100 * (1 - float(np.mean(run["worker_busy"])))
+            print("%-16s %8d %12.3f %12.0f %10.2f %12.2f %12.2f"
+                  % (game, workers, seconds, steps_per_s, speed_up, optimizer_share, idle_share), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
