@@ -28,6 +28,7 @@ import signal
 import sys
 import time
 import traceback
+import typing
 from typing import Optional
 
 import numpy as np
@@ -63,8 +64,8 @@ class Settings:
         "help": "evaluate the distribution mean every this many generations"})
     eval_episodes: int = dataclasses.field(default=32, metadata={
         "help": "fresh-seed episodes per evaluation of the mean"})
-    antithetic: bool = dataclasses.field(default=False, metadata={
-        "help": "antithetic (mirrored) sampling for openes and pepg"})
+    antithetic: Optional[bool] = dataclasses.field(default=None, metadata={
+        "kind": "switch", "help": "antithetic (mirrored) sampling for openes, on unless 0 (pepg always mirrors)"})
     cap_time: bool = dataclasses.field(default=False, metadata={
         "help": "cap training episodes at twice the previous generation's mean length"})
     retrain: bool = dataclasses.field(default=False, metadata={
@@ -76,6 +77,8 @@ class Settings:
         "help": "per-generation sigma decay (openes, pepg, ga); optimizer default if unset"})
     weight_decay: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "L2 pull toward zero on the fitness; optimizer default if unset"})
+    cma_diagonal: bool = dataclasses.field(default=False, metadata={
+        "help": "separable (diagonal) CMA-ES at any size: learns faster, costs O(n); automatic above 1000 parameters"})
     common_seeds: bool = dataclasses.field(default=False, metadata={
         "help": "every candidate of a generation plays the same episode seeds (common random numbers)"})
     batch_mode: str = dataclasses.field(default="mean", metadata={
@@ -104,25 +107,36 @@ class Settings:
 STOP_SETTINGS = ("generations", "target", "time_limit", "log_dir")  # a resume takes these from its command
 
 
+def switch(text):
+    """A flag's value as estool wrote them (`--retrain 1`) or as a bare flag (`--retrain`)."""
+    lowered = text.lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError("expected 1 or 0, got %r" % text)
+
+
+def value_type(field):
+    """int for `int` and `Optional[int]`, and so on."""
+    arguments = [argument for argument in typing.get_args(field.type) if argument is not type(None)]
+    return arguments[0] if arguments else field.type
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="train.py", description="Train a policy with evolution strategies over MPI.")
     for field in dataclasses.fields(Settings):
         meta = dict(field.metadata)
-        flags = meta.pop("flags", None)
-        if field.type is bool:
-            parser.add_argument(*(flags or ("--" + field.name,)), dest=field.name, action="store_true",
-                                help=meta["help"])
-            continue
-        kind = {int: int, float: float, str: str}.get(field.type)
-        if kind is None:  # Optional[...]
-            kind = int if "int" in str(field.type) else float
-        if flags is None and field.default is dataclasses.MISSING:
-            parser.add_argument(field.name, type=kind, **meta)
+        flags = meta.pop("flags", None) or ("--" + field.name,)
+        kind = meta.pop("kind", None)
+        if field.default is dataclasses.MISSING:
+            parser.add_argument(field.name, **meta)
+        elif field.type is bool or kind == "switch":
+            parser.add_argument(*flags, dest=field.name, type=switch, nargs="?", const=True, default=field.default,
+                                metavar="0|1", **meta)
         else:
-            default = None if field.default is dataclasses.MISSING else field.default
-            parser.add_argument(*(flags or ("--" + field.name,)), dest=field.name, type=kind,
-                                default=default, **meta)
+            parser.add_argument(*flags, dest=field.name, type=value_type(field), default=field.default, **meta)
     return parser
 
 
@@ -150,6 +164,10 @@ def check_settings(settings):
         raise UsageError("--time_limit must be a positive number of seconds, got %s" % settings.time_limit)
     if settings.target is not None and not math.isfinite(settings.target):
         raise UsageError("--target must be a finite score")
+    if settings.cma_diagonal and settings.optimizer != "cma":
+        raise UsageError("--cma_diagonal applies to -o cma only")
+    if settings.antithetic is not None and settings.optimizer != "openes":
+        raise UsageError("--antithetic applies to -o openes only (pepg and ses always sample symmetrically)")
     if settings.resume and settings.fresh:
         raise UsageError("--resume and --fresh contradict each other: pick one")
     try:
@@ -225,8 +243,10 @@ def new_evolution(settings, game):
         options["sigma_decay"] = settings.sigma_decay
     if settings.weight_decay is not None:
         options["weight_decay"] = settings.weight_decay
-    if settings.antithetic:
-        options["antithetic"] = True
+    if settings.antithetic is not None:
+        options["antithetic"] = settings.antithetic
+    if settings.cma_diagonal:
+        options["diagonal"] = True
     optimizer = es.make_optimizer(settings.optimizer, num_params, settings.popsize,
                                   sigma_init=settings.sigma_init, seed=settings.seed_start, **options)
     return Evolution(optimizer)

@@ -13,21 +13,47 @@ Because the first reset restores the state saved right after building, like ever
 reset, the first episode of a fresh environment starts from exactly the same state as the
 rest. Motor settings (setJointMotorControl2) are not part of a saved state: set them again
 after `reset`.
+
+Helpers shared by the pybullet envs: `check_render_mode`, `open_scene` (falls back to DIRECT
+without a display), `configure_physics`; `BulletScene.wait_for_real_time` paces a window.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+import time
 from collections.abc import Callable, Sequence
 
+import gymnasium
 import numpy as np
 import pybullet
+import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
 
+def check_render_mode(metadata: dict, render_mode: str | None) -> None:
+    """Raise ValueError unless render_mode is None or one of metadata['render_modes']."""
+    if render_mode is not None and render_mode not in metadata["render_modes"]:
+        raise ValueError(
+            f"render_mode must be one of {metadata['render_modes']} or None, got {render_mode!r}"
+        )
+
+
+def configure_physics(
+    client: BulletClient, time_step_s: float, solver_iterations: int, gravity_z_mps2: float
+) -> None:
+    """Find models in pybullet_data, set solver, time step and gravity (along z, signed)."""
+    client.setAdditionalSearchPath(pybullet_data.getDataPath())
+    # Sorted contact pairs make restoreState replay exactly, whatever ran before.
+    client.setPhysicsEngineParameter(numSolverIterations=solver_iterations,
+                                     deterministicOverlappingPairs=1)
+    client.setTimeStep(time_step_s)
+    client.setGravity(0, 0, gravity_z_mps2)
+
+
 class BulletScene:
-    """Owns one pybullet connection, a saved start state, and an offscreen camera."""
+    """Owns one pybullet connection, a saved start state, an offscreen camera, GUI pacing."""
 
     def __init__(self, gui: bool = False):
         if gui and sys.platform.startswith("linux") and not (
@@ -43,6 +69,7 @@ class BulletScene:
             # The side panels hide the scene and slow the window down.
             self.client.configureDebugVisualizer(pybullet.COV_ENABLE_GUI, 0)
         self._start_state_id: int | None = None
+        self._last_frame_time_s: float | None = None
 
     @property
     def is_built(self) -> bool:
@@ -114,6 +141,13 @@ class BulletScene:
                 cameraTargetPosition=list(target_position),
             )
 
+    def wait_for_real_time(self, frame_period_s: float) -> None:
+        """Sleep until frame_period_s has passed since the last call: simulation outruns a window."""
+        now_s = time.monotonic()
+        if self._last_frame_time_s is not None:
+            time.sleep(max(0.0, frame_period_s - (now_s - self._last_frame_time_s)))
+        self._last_frame_time_s = time.monotonic()
+
     def close(self) -> None:
         """Disconnect; safe to call more than once."""
         if self.client is not None:
@@ -134,3 +168,13 @@ class BulletScene:
         )
         # rgba is a flat sequence or an array depending on how pybullet was built.
         return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+
+
+def open_scene(render_mode: str | None) -> BulletScene:
+    """A BulletScene with a GUI window for render_mode 'human' where a display exists."""
+    if render_mode == "human":
+        try:
+            return BulletScene(gui=True)
+        except RuntimeError as error:  # no display: run headless so the env still works
+            gymnasium.logger.warn(f"{error}; running headless instead")
+    return BulletScene(gui=False)

@@ -8,15 +8,13 @@ loaded once; every reset restores the state saved right after loading.
 """
 
 import math
-import time
 
 import gymnasium
 import numpy as np
 import pybullet
-import pybullet_data
 from gymnasium import spaces
 
-from custom_envs.bullet_scene import BulletScene
+from custom_envs.bullet_scene import check_render_mode, configure_physics, open_scene
 
 PHYSICS_STEP_S = 1.0 / 240.0
 SOLVER_ITERATIONS = 150
@@ -82,16 +80,6 @@ CAMERA_YAW_DEG = 180.0
 CAMERA_PITCH_DEG = -40.0
 
 
-def open_scene(render_mode):
-    """A BulletScene with a GUI window for render_mode 'human' where a display exists."""
-    if render_mode == "human":
-        try:
-            return BulletScene(gui=True)
-        except RuntimeError as error:  # no display: run headless so the env still works
-            gymnasium.logger.warn(f"{error}; running headless instead")
-    return BulletScene(gui=False)
-
-
 class KukaGraspingEnv(gymnasium.Env):
     """Steer a descending Kuka gripper over a randomly placed block so that it grasps it.
 
@@ -106,8 +94,7 @@ class KukaGraspingEnv(gymnasium.Env):
 
     def __init__(self, render_mode=None, max_episode_steps=1000,
                  render_width=320, render_height=240):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
+        check_render_mode(self.metadata, render_mode)
         self.render_mode = render_mode
         self.max_episode_steps = int(max_episode_steps)
         self.render_width = int(render_width)
@@ -116,7 +103,6 @@ class KukaGraspingEnv(gymnasium.Env):
         self.observation_space = spaces.Box(-OBSERVATION_BOUND, OBSERVATION_BOUND, shape=(9,),
                                             dtype=np.float32)
         self._scene = open_scene(render_mode)
-        self._last_frame_time_s = None
 
     @property
     def _client(self):
@@ -124,12 +110,7 @@ class KukaGraspingEnv(gymnasium.Env):
 
     def _build_scene(self, client):
         """Load plane, table, block, arm and tray; called once, before the start state is saved."""
-        client.setAdditionalSearchPath(pybullet_data.getDataPath())
-        # Sorted contact pairs make restoreState replay exactly, whatever ran before.
-        client.setPhysicsEngineParameter(numSolverIterations=SOLVER_ITERATIONS,
-                                         deterministicOverlappingPairs=1)
-        client.setTimeStep(PHYSICS_STEP_S)
-        client.setGravity(0, 0, GRAVITY_MPS2)
+        configure_physics(client, PHYSICS_STEP_S, SOLVER_ITERATIONS, GRAVITY_MPS2)
         client.loadURDF("plane.urdf", PLANE_POSITION)
         client.loadURDF("table/table.urdf", TABLE_POSITION)
         self._block_id = client.loadURDF("block.urdf", (BLOCK_X_RANGE_M[0], 0.0, BLOCK_DROP_HEIGHT_M))
@@ -255,11 +236,7 @@ class KukaGraspingEnv(gymnasium.Env):
         if self.render_mode == "human":
             self._scene.point_gui_camera(CAMERA_TARGET, CAMERA_DISTANCE_M, CAMERA_YAW_DEG,
                                          CAMERA_PITCH_DEG)
-            # Pace the window at real time; simulation is faster than that.
-            now_s = time.monotonic()
-            if self._last_frame_time_s is not None:
-                time.sleep(max(0.0, PHYSICS_STEP_S - (now_s - self._last_frame_time_s)))
-            self._last_frame_time_s = time.monotonic()
+            self._scene.wait_for_real_time(PHYSICS_STEP_S)
         return None
 
     def close(self):

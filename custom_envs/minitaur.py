@@ -7,15 +7,13 @@ saved right after loading, so an episode depends only on its seed.
 """
 
 import math
-import time
 
 import gymnasium
 import numpy as np
 import pybullet
-import pybullet_data
 from gymnasium import spaces
 
-from custom_envs.bullet_scene import BulletScene
+from custom_envs.bullet_scene import check_render_mode, configure_physics, open_scene
 
 NUM_MOTORS = 8
 # Motor order of the observation and the action; each leg has an L and an R motor.
@@ -122,16 +120,6 @@ def motor_torques(desired_angles, angles, velocities, battery_voltage_v, viscous
     return applied, observed
 
 
-def open_scene(render_mode):
-    """A BulletScene with a GUI window for render_mode 'human' where a display exists."""
-    if render_mode == "human":
-        try:
-            return BulletScene(gui=True)
-        except RuntimeError as error:  # no display: run headless so the env still works
-            gymnasium.logger.warn(f"{error}; running headless instead")
-    return BulletScene(gui=False)
-
-
 class MinitaurEnv(gymnasium.Env):
     """Walk the minitaur forward (+x) for up to 1000 control steps of 0.01 s.
 
@@ -149,8 +137,7 @@ class MinitaurEnv(gymnasium.Env):
                  randomize_dynamics=True, render_width=320, render_height=240):
         if payload not in PAYLOADS:
             raise ValueError(f"payload must be one of {PAYLOADS}, got {payload!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
+        check_render_mode(self.metadata, render_mode)
         self.payload = payload
         self.render_mode = render_mode
         self.max_episode_steps = int(max_episode_steps)
@@ -172,7 +159,6 @@ class MinitaurEnv(gymnasium.Env):
         self.observation_space = spaces.Box(-observation_high, observation_high, dtype=np.float32)
 
         self._scene = open_scene(render_mode)
-        self._last_frame_time_s = None
 
     @property
     def _client(self):
@@ -180,12 +166,7 @@ class MinitaurEnv(gymnasium.Env):
 
     def _build_scene(self, client):
         """Load the ground, payload and robot; called once, before the start state is saved."""
-        client.setAdditionalSearchPath(pybullet_data.getDataPath())
-        # Sorted contact pairs make restoreState replay exactly, whatever ran before.
-        client.setPhysicsEngineParameter(numSolverIterations=SOLVER_ITERATIONS,
-                                         deterministicOverlappingPairs=1)
-        client.setTimeStep(PHYSICS_STEP_S)
-        client.setGravity(0, 0, GRAVITY_MPS2)
+        configure_physics(client, PHYSICS_STEP_S, SOLVER_ITERATIONS, GRAVITY_MPS2)
         self._ground_id = client.loadURDF("plane.urdf")
         self._payload_id = None
         if self.payload == "duck":
@@ -342,11 +323,7 @@ class MinitaurEnv(gymnasium.Env):
         if self.render_mode == "human":
             self._scene.point_gui_camera(base_position, CAMERA_DISTANCE_M, CAMERA_YAW_DEG,
                                          CAMERA_PITCH_DEG)
-            # Pace the window at real time; simulation is faster than that.
-            now_s = time.monotonic()
-            if self._last_frame_time_s is not None:
-                time.sleep(max(0.0, CONTROL_STEP_S - (now_s - self._last_frame_time_s)))
-            self._last_frame_time_s = time.monotonic()
+            self._scene.wait_for_real_time(CONTROL_STEP_S)
         return None
 
     def close(self):

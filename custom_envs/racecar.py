@@ -32,7 +32,7 @@ import numpy as np
 import pybullet_data
 from gymnasium import spaces
 
-from custom_envs.bullet_scene import BulletScene
+from custom_envs.bullet_scene import BulletScene, check_render_mode
 
 TIME_STEP_S = 0.01
 GRAVITY_M_S2 = 10.0
@@ -78,10 +78,7 @@ class RacecarEnv(gymnasium.Env):
     }
 
     def __init__(self, render_mode: str | None = None, render_width: int = 320, render_height: int = 240):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}"
-            )
+        check_render_mode(self.metadata, render_mode)
         self.render_mode = render_mode
         self.render_width = render_width
         self.render_height = render_height

@@ -103,35 +103,68 @@ def test_a_failing_environment_ends_the_job_quickly_with_its_seed(tmp_path):
     assert "BrokenAfterSteps" in completed.stderr
 
 
-def test_a_killed_worker_ends_the_job_and_leaves_valid_files(tmp_path):
-    command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "2", "-t", "4", "--generations", "100000",
-               "--log_dir", str(tmp_path)] + QUICK
+def start_training_and_wait_for_a_generation(log_dir):
+    """A long cartpole run in the background, returned once its first generation is on disk."""
+    command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "2", "-t", "4",
+               "--log_dir", str(log_dir)] + QUICK
     process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    name = "%s.cma.1.8" % GAME
     deadline = time.monotonic() + 60
-    while not os.path.exists(os.path.join(tmp_path, name + ".hist.json")) and time.monotonic() < deadline:
+    while not os.path.exists(os.path.join(log_dir, "%s.cma.1.8.hist.json" % GAME)) and time.monotonic() < deadline:
         time.sleep(0.2)
+    return process
+
+
+def rank_process(launcher_pid, rank):
+    """The pid of MPI rank `rank` among the descendants of `launcher_pid` (read from /proc)."""
+    children = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open("/proc/%s/stat" % entry) as stream:
+                    parent = int(stream.read().rsplit(")", 1)[1].split()[1])
+            except OSError:
+                continue
+            children.setdefault(parent, []).append(int(entry))
+    descendants, frontier = [], [launcher_pid]
+    while frontier:
+        frontier = [child for pid in frontier for child in children.get(pid, [])]
+        descendants += frontier
+    for pid in descendants:
+        try:
+            with open("/proc/%d/environ" % pid, "rb") as stream:
+                environment = stream.read().split(b"\0")
+        except OSError:
+            continue
+        if b"PMI_RANK=%d" % rank in environment:
+            return pid
+    raise AssertionError("rank %d not found below pid %d" % (rank, launcher_pid))
+
+
+def test_a_killed_worker_ends_the_job_and_leaves_valid_files(tmp_path):
+    process = start_training_and_wait_for_a_generation(tmp_path)
+    name = "%s.cma.1.8" % GAME
     time.sleep(1.0)
-    workers = subprocess.run(["pgrep", "-f", "train.py %s" % GAME], capture_output=True, text=True).stdout.split()
-    ranks = [int(pid) for pid in workers if int(pid) != process.pid]
-    assert ranks, "no rank processes found"
-    os.kill(max(ranks), signal.SIGKILL)
+    worker = rank_process(process.pid, rank=1)
+    os.kill(worker, signal.SIGKILL)
     started = time.monotonic()
     process.wait(timeout=30)
     assert time.monotonic() - started < 30
     assert process.returncode != 0
-    for suffix in (".json", ".best.json", ".hist.json", ".log.json"):
-        if os.path.exists(os.path.join(tmp_path, name + suffix)):
-            load(tmp_path, name, suffix)  # parses: nothing torn
+    for suffix in (".json", ".hist.json", ".log.json"):
+        load(tmp_path, name, suffix)  # parses: nothing torn
+    if os.path.exists(os.path.join(tmp_path, name + ".best.json")):
+        load(tmp_path, name, ".best.json")
+    saved_generations = len(load(tmp_path, name, ".hist.json")["rows"])
+    # The checkpoint is whole too: the run continues from the last completed generation.
+    resumed = run_train([GAME, "-n", "2", "-t", "4", "--resume", "--generations", str(saved_generations + 1)]
+                        + QUICK, tmp_path)
+    assert "resuming" in resumed.stdout
+    assert len(load(tmp_path, name, ".hist.json")["rows"]) == saved_generations + 1
 
 
 def test_sigint_saves_and_stops_cleanly(tmp_path):
-    command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "2", "-t", "4", "--log_dir", str(tmp_path)] + QUICK
-    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = start_training_and_wait_for_a_generation(tmp_path)
     name = "%s.cma.1.8" % GAME
-    deadline = time.monotonic() + 60
-    while not os.path.exists(os.path.join(tmp_path, name + ".hist.json")) and time.monotonic() < deadline:
-        time.sleep(0.2)
     process.send_signal(signal.SIGINT)
     stdout, stderr = process.communicate(timeout=30)
     assert process.returncode == 0, stdout + stderr
