@@ -279,7 +279,6 @@ class JobDispatcher:
         self.channel = channel
         self.worker_ranks = list(worker_ranks)
         self.waiting = collections.deque()
-        self.outstanding = {}
         self.results = []
         self.expected = 0
 
@@ -287,7 +286,6 @@ class JobDispatcher:
         self.waiting = collections.deque(jobs)
         self.results = []
         self.expected = len(jobs)
-        self.outstanding = {rank: 0 for rank in self.worker_ranks}
         for _ in range(JOBS_AHEAD_PER_WORKER):
             for rank in self.worker_ranks:
                 self._give(rank)
@@ -295,7 +293,6 @@ class JobDispatcher:
     def _give(self, rank):
         if self.waiting:
             self.channel.send(self.waiting.popleft(), rank)
-            self.outstanding[rank] += 1
 
     def finish(self, interrupted):
         """Every job's Result, or None if `interrupted()` turned true first."""
@@ -308,7 +305,6 @@ class JobDispatcher:
                 continue
             rank, result = arrived
             self.results.append(result)
-            self.outstanding[rank] -= 1
             self._give(rank)
         return self.results
 
@@ -326,7 +322,7 @@ class GenerationSummary:
     num_workers: int
 
 
-def summarise(settings, evolution, results):
+def summarise(settings, results):
     """Fitness per candidate and the evaluation from a generation's results."""
     fitness = np.empty(settings.popsize)
     train_steps = np.zeros(settings.popsize)
@@ -479,17 +475,19 @@ def run_master(channel, settings, game):
     while reason is None:
         generation_started_at = time.monotonic()
         dispatcher.start(plan_jobs(settings, evolution))
-        ask_started_at = time.monotonic()
-        evolution.candidates()  # ask the master's replica while the workers roll out
-        ask_s = time.monotonic() - ask_started_at
-        if pending_summary is not None:  # record the previous generation while the workers roll out
+        # While the workers roll out: record the last generation (before the ask below changes
+        # the optimizer's state, so the checkpoint sits exactly between generations), then ask.
+        if pending_summary is not None:
             finish_generation(settings, record, evolution, pending_summary, started_at, recent_durations_s)
             pending_summary = None
+        ask_started_at = time.monotonic()
+        evolution.candidates()
+        ask_s = time.monotonic() - ask_started_at
         results = dispatcher.finish(lambda: bool(interrupted))
         if results is None:
             reason = "interrupted by signal %d" % interrupted[0]
             break
-        fitness, steps, episode_cap, eval_rewards = summarise(settings, evolution, results)
+        fitness, steps, episode_cap, eval_rewards = summarise(settings, results)
         eval_score = float(np.mean(eval_rewards)) if eval_rewards is not None else None
         conclude = mpi_protocol.Conclude(evolution.generation, fitness, eval_score,
                                          mean_digest(evolution.optimizer.current_param()), episode_cap)

@@ -103,6 +103,16 @@ def test_a_failing_environment_ends_the_job_quickly_with_its_seed(tmp_path):
     assert "BrokenAfterSteps" in completed.stderr
 
 
+LONG_RUN = 40  # generations: more than pass before a background run is interrupted
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_history(tmp_path_factory):
+    log_dir = tmp_path_factory.mktemp("uninterrupted")
+    run_train([GAME, "-n", "2", "-t", "4", "--generations", str(LONG_RUN)] + QUICK, log_dir)
+    return comparable(load(log_dir, "%s.cma.1.8" % GAME, ".hist.json"))
+
+
 def start_training_and_wait_for_a_generation(log_dir):
     """A long cartpole run in the background, returned once its first generation is on disk."""
     command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "2", "-t", "4",
@@ -140,7 +150,7 @@ def rank_process(launcher_pid, rank):
     raise AssertionError("rank %d not found below pid %d" % (rank, launcher_pid))
 
 
-def test_a_killed_worker_ends_the_job_and_leaves_valid_files(tmp_path):
+def test_a_killed_worker_ends_the_job_and_leaves_valid_files(tmp_path, uninterrupted_history):
     process = start_training_and_wait_for_a_generation(tmp_path)
     name = "%s.cma.1.8" % GAME
     time.sleep(1.0)
@@ -154,25 +164,22 @@ def test_a_killed_worker_ends_the_job_and_leaves_valid_files(tmp_path):
         load(tmp_path, name, suffix)  # parses: nothing torn
     if os.path.exists(os.path.join(tmp_path, name + ".best.json")):
         load(tmp_path, name, ".best.json")
-    saved_generations = len(load(tmp_path, name, ".hist.json")["rows"])
-    # The checkpoint is whole too: the run continues from the last completed generation.
-    resumed = run_train([GAME, "-n", "2", "-t", "4", "--resume", "--generations", str(saved_generations + 1)]
-                        + QUICK, tmp_path)
+    assert len(load(tmp_path, name, ".hist.json")["rows"]) < LONG_RUN
+    # The checkpoint is whole too: the run continues from the last completed generation as if never stopped.
+    resumed = run_train([GAME, "-n", "2", "-t", "4", "--resume", "--generations", str(LONG_RUN)] + QUICK, tmp_path)
     assert "resuming" in resumed.stdout
-    assert len(load(tmp_path, name, ".hist.json")["rows"]) == saved_generations + 1
+    assert comparable(load(tmp_path, name, ".hist.json")) == uninterrupted_history
 
 
-def test_sigint_saves_and_stops_cleanly(tmp_path):
+def test_sigint_saves_and_stops_cleanly(tmp_path, uninterrupted_history):
     process = start_training_and_wait_for_a_generation(tmp_path)
     name = "%s.cma.1.8" % GAME
     process.send_signal(signal.SIGINT)
     stdout, stderr = process.communicate(timeout=30)
     assert process.returncode == 0, stdout + stderr
     assert "interrupted" in stdout and "--resume" in stdout
-    history = load(tmp_path, name, ".hist.json")
-    completed_generations = len(history["rows"])
-    assert completed_generations >= 1
-    resumed = run_train([GAME, "-n", "2", "-t", "4", "--resume", "--generations", str(completed_generations + 1)]
-                        + QUICK, tmp_path)
+    completed_generations = len(load(tmp_path, name, ".hist.json")["rows"])
+    assert 1 <= completed_generations < LONG_RUN
+    resumed = run_train([GAME, "-n", "2", "-t", "4", "--resume", "--generations", str(LONG_RUN)] + QUICK, tmp_path)
     assert "resuming" in resumed.stdout
-    assert len(load(tmp_path, name, ".hist.json")["rows"]) == completed_generations + 1
+    assert comparable(load(tmp_path, name, ".hist.json")) == uninterrupted_history
