@@ -293,6 +293,12 @@ class EvolutionStrategy:
             self.best_fitness = self.current_best_fitness
             self._best_params = np.array(self._solutions[best_row])
 
+    def _init_sigma_schedule(self, sigma_init, sigma_decay, sigma_limit):
+        """Check and keep the start sigma and its decay factor and floor (PEPG, OpenES, GA)."""
+        self.sigma_init = _require_real("sigma_init", sigma_init, low=0.0, low_open=True)
+        self.sigma_decay = _require_real("sigma_decay", sigma_decay, 0.0, 1.0, low_open=True)
+        self.sigma_limit = _require_real("sigma_limit", sigma_limit, low=0.0)
+
     def _penalised(self, fitness):
         if self.weight_decay > 0:
             return fitness - weight_decay_penalty(self.weight_decay, self._solutions)
@@ -395,9 +401,42 @@ class CMAES(EvolutionStrategy):
         return float(np.sqrt(np.mean(stds * stds)))
 
 
+# ---------------------------------------------------------------- mean + gradient step
+
+class MeanCentredStrategy(EvolutionStrategy):
+    """Base of PEPG and OpenES: samples around a mean ``mu`` that a step rule (Adam or SGD)
+    moves along a fitness-gradient estimate, with a decaying learning rate."""
+
+    def __init__(self, num_params, popsize, seed, weight_decay, forget_best, x0, learning_rate,
+                 learning_rate_decay, learning_rate_limit, rank_fitness, update_rule):
+        super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
+        self.learning_rate = _require_real("learning_rate", learning_rate, low=0.0, low_open=True)
+        self.learning_rate_decay = _require_real("learning_rate_decay", learning_rate_decay,
+                                                 0.0, 1.0, low_open=True)
+        self.learning_rate_limit = _require_real("learning_rate_limit", learning_rate_limit,
+                                                 low=0.0)
+        self.rank_fitness = bool(rank_fitness)
+        self.mu = _initial_mean(x0, self.num_params)
+        self._step_rule = _make_step_rule(update_rule, self.num_params)
+
+    def current_param(self):
+        """The distribution mean."""
+        return self.mu.copy()
+
+    def _set_center(self, params):
+        self.mu = params.copy()
+
+    def _step_mean(self, gradient):
+        self.mu = self.mu + self._step_rule.step(gradient, self.learning_rate)
+
+    def _decay_learning_rate(self):
+        if self.learning_rate > self.learning_rate_limit:
+            self.learning_rate *= self.learning_rate_decay
+
+
 # ---------------------------------------------------------------- OpenAI-ES
 
-class OpenES(EvolutionStrategy):
+class OpenES(MeanCentredStrategy):
     """OpenAI-ES (Salimans et al. 2017): isotropic Gaussian of fixed or decaying sigma, mean
     moved by Adam (or SGD) along the normalised-fitness gradient estimate.
 
@@ -409,22 +448,13 @@ class OpenES(EvolutionStrategy):
                  learning_rate=0.01, learning_rate_decay=0.9999, learning_rate_limit=0.001,
                  popsize=256, antithetic=False, weight_decay=0.01, rank_fitness=True,
                  forget_best=True, seed=None, x0=None, update_rule="adam"):
-        super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
-        self.sigma_init = _require_real("sigma_init", sigma_init, low=0.0, low_open=True)
+        super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0, learning_rate,
+                         learning_rate_decay, learning_rate_limit, rank_fitness, update_rule)
+        self._init_sigma_schedule(sigma_init, sigma_decay, sigma_limit)
         self.sigma = self.sigma_init
-        self.sigma_decay = _require_real("sigma_decay", sigma_decay, 0.0, 1.0, low_open=True)
-        self.sigma_limit = _require_real("sigma_limit", sigma_limit, low=0.0)
-        self.learning_rate = _require_real("learning_rate", learning_rate, low=0.0, low_open=True)
-        self.learning_rate_decay = _require_real("learning_rate_decay", learning_rate_decay,
-                                                 0.0, 1.0, low_open=True)
-        self.learning_rate_limit = _require_real("learning_rate_limit", learning_rate_limit,
-                                                 low=0.0)
         self.antithetic = bool(antithetic)
         if self.antithetic and self.popsize % 2:
             raise ValueError(f"antithetic sampling needs an even popsize, got {self.popsize}")
-        self.rank_fitness = bool(rank_fitness)
-        self.mu = _initial_mean(x0, self.num_params)
-        self._step_rule = _make_step_rule(update_rule, self.num_params)
 
     def _num_streams(self):
         return self.popsize // 2 if self.antithetic else self.popsize
@@ -447,19 +477,10 @@ class OpenES(EvolutionStrategy):
         spread = shaped.std()
         if spread > 0:  # all-equal fitness carries no direction
             normalised = (shaped - shaped.mean()) / spread
-            gradient = self._noise.T @ normalised / (self.popsize * self.sigma)
-            self.mu = self.mu + self._step_rule.step(gradient, self.learning_rate)
+            self._step_mean(self._noise.T @ normalised / (self.popsize * self.sigma))
         if self.sigma > self.sigma_limit:
             self.sigma *= self.sigma_decay
-        if self.learning_rate > self.learning_rate_limit:
-            self.learning_rate *= self.learning_rate_decay
-
-    def current_param(self):
-        """The distribution mean."""
-        return self.mu.copy()
-
-    def _set_center(self, params):
-        self.mu = params.copy()
+        self._decay_learning_rate()
 
     def rms_stdev(self):
         return float(self.sigma)
@@ -467,7 +488,7 @@ class OpenES(EvolutionStrategy):
 
 # ---------------------------------------------------------------- PEPG
 
-class PEPG(EvolutionStrategy):
+class PEPG(MeanCentredStrategy):
     """PEPG (Sehnke et al. 2010) as extended in estool: per-parameter sigma, symmetric
     (antithetic) sampling, a baseline, sigma learning rate with a per-step change limit, Adam on
     the mean, and an elite variant (elite_ratio > 0: the mean moves to the average of the best
@@ -483,18 +504,12 @@ class PEPG(EvolutionStrategy):
                  learning_rate_decay=0.9999, learning_rate_limit=0.01, elite_ratio=0.0,
                  popsize=256, average_baseline=True, weight_decay=0.01, rank_fitness=True,
                  forget_best=True, seed=None, x0=None, update_rule="adam"):
-        super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
-        self.sigma_init = _require_real("sigma_init", sigma_init, low=0.0, low_open=True)
+        super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0, learning_rate,
+                         learning_rate_decay, learning_rate_limit, rank_fitness, update_rule)
+        self._init_sigma_schedule(sigma_init, sigma_decay, sigma_limit)
         self.sigma_alpha = _require_real("sigma_alpha", sigma_alpha, low=0.0)
-        self.sigma_decay = _require_real("sigma_decay", sigma_decay, 0.0, 1.0, low_open=True)
-        self.sigma_limit = _require_real("sigma_limit", sigma_limit, low=0.0)
         self.sigma_max_change = _require_real("sigma_max_change", sigma_max_change, 0.0, 1.0,
                                               low_open=True, high_open=True)
-        self.learning_rate = _require_real("learning_rate", learning_rate, low=0.0, low_open=True)
-        self.learning_rate_decay = _require_real("learning_rate_decay", learning_rate_decay,
-                                                 0.0, 1.0, low_open=True)
-        self.learning_rate_limit = _require_real("learning_rate_limit", learning_rate_limit,
-                                                 low=0.0)
         self.average_baseline = bool(average_baseline)
         if self.average_baseline and self.popsize % 2:
             raise ValueError(f"PEPG with average_baseline=True needs an even popsize, "
@@ -507,10 +522,7 @@ class PEPG(EvolutionStrategy):
         self.elite_popsize = int(2 * self.batch_size * self.elite_ratio)
         if self.elite_ratio > 0 and self.elite_popsize < 1:
             raise ValueError(f"elite_ratio {self.elite_ratio} keeps no row of {self.popsize}")
-        self.rank_fitness = bool(rank_fitness)
-        self.mu = _initial_mean(x0, self.num_params)
         self.sigma = np.full(self.num_params, self.sigma_init)
-        self._step_rule = _make_step_rule(update_rule, self.num_params)
 
     def _row_offset(self):
         return 0 if self.average_baseline else 1
@@ -546,8 +558,7 @@ class PEPG(EvolutionStrategy):
             elite_rows = np.argsort(-pair_fitness, kind="stable")[:self.elite_popsize]
             self.mu = self.mu + np.concatenate([epsilon, -epsilon])[elite_rows].mean(axis=0)
         elif scale > 0:
-            gradient = (plus - minus) @ epsilon / (2 * self.batch_size * scale)
-            self.mu = self.mu + self._step_rule.step(gradient, self.learning_rate)
+            self._step_mean((plus - minus) @ epsilon / (2 * self.batch_size * scale))
 
         if self.sigma_alpha > 0 and scale > 0:
             sigma = self.sigma
@@ -560,15 +571,7 @@ class PEPG(EvolutionStrategy):
         if self.sigma_decay < 1:
             self.sigma = np.where(self.sigma > self.sigma_limit,
                                   self.sigma * self.sigma_decay, self.sigma)
-        if self.learning_rate_decay < 1 and self.learning_rate > self.learning_rate_limit:
-            self.learning_rate *= self.learning_rate_decay
-
-    def current_param(self):
-        """The distribution mean."""
-        return self.mu.copy()
-
-    def _set_center(self, params):
-        self.mu = params.copy()
+        self._decay_learning_rate()
 
     def rms_stdev(self):
         return float(np.sqrt(np.mean(self.sigma * self.sigma)))
@@ -588,10 +591,8 @@ class SimpleGA(EvolutionStrategy):
                  popsize=256, elite_ratio=0.1, forget_best=False, weight_decay=0.01, seed=None,
                  x0=None):
         super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
-        self.sigma_init = _require_real("sigma_init", sigma_init, low=0.0, low_open=True)
+        self._init_sigma_schedule(sigma_init, sigma_decay, sigma_limit)
         self.sigma = self.sigma_init
-        self.sigma_decay = _require_real("sigma_decay", sigma_decay, 0.0, 1.0, low_open=True)
-        self.sigma_limit = _require_real("sigma_limit", sigma_limit, low=0.0)
         self.elite_ratio = _require_real("elite_ratio", elite_ratio, 0.0, 1.0, low_open=True)
         self.elite_popsize = int(self.popsize * self.elite_ratio)
         if self.elite_popsize < 1:

@@ -15,7 +15,8 @@ rest. Motor settings (setJointMotorControl2) are not part of a saved state: set 
 after `reset`.
 
 Helpers shared by the pybullet envs: `check_render_mode`, `open_scene` (falls back to DIRECT
-without a display), `configure_physics`; `BulletScene.wait_for_real_time` paces a window.
+without a display), `configure_physics`, and `BulletScene.render_orbit_for_mode` (a render()
+for either render mode, pacing the GUI window at real time).
 """
 
 from __future__ import annotations
@@ -141,8 +142,29 @@ class BulletScene:
                 cameraTargetPosition=list(target_position),
             )
 
-    def wait_for_real_time(self, frame_period_s: float) -> None:
-        """Sleep until frame_period_s has passed since the last call: simulation outruns a window."""
+    def render_orbit_for_mode(
+        self,
+        render_mode: str | None,
+        target_position: Sequence[float],
+        distance_m: float,
+        yaw_deg: float,
+        pitch_deg: float,
+        width: int,
+        height: int,
+        frame_period_s: float,
+    ) -> np.ndarray | None:
+        """An env's render() with an orbiting camera: the frame for 'rgb_array'; for 'human'
+        aim the GUI camera, wait until frame_period_s has passed since the last frame and
+        return None; None for no render_mode."""
+        if render_mode == "rgb_array":
+            return self.render_orbit(target_position, distance_m, yaw_deg, pitch_deg, width, height)
+        if render_mode == "human":
+            self.point_gui_camera(target_position, distance_m, yaw_deg, pitch_deg)
+            self._wait_for_real_time(frame_period_s)
+        return None
+
+    def _wait_for_real_time(self, frame_period_s: float) -> None:
+        # Simulation outruns real time; a window shown that fast is no use to watch.
         now_s = time.monotonic()
         if self._last_frame_time_s is not None:
             time.sleep(max(0.0, frame_period_s - (now_s - self._last_frame_time_s)))

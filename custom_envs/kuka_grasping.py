@@ -230,14 +230,9 @@ class KukaGraspingEnv(gymnasium.Env):
         return self._observation(), float(reward), bool(reached_tray), truncated, info
 
     def render(self):
-        if self.render_mode == "rgb_array":
-            return self._scene.render_orbit(CAMERA_TARGET, CAMERA_DISTANCE_M, CAMERA_YAW_DEG,
-                                            CAMERA_PITCH_DEG, self.render_width, self.render_height)
-        if self.render_mode == "human":
-            self._scene.point_gui_camera(CAMERA_TARGET, CAMERA_DISTANCE_M, CAMERA_YAW_DEG,
-                                         CAMERA_PITCH_DEG)
-            self._scene.wait_for_real_time(PHYSICS_STEP_S)
-        return None
+        return self._scene.render_orbit_for_mode(
+            self.render_mode, CAMERA_TARGET, CAMERA_DISTANCE_M, CAMERA_YAW_DEG, CAMERA_PITCH_DEG,
+            self.render_width, self.render_height, frame_period_s=PHYSICS_STEP_S)
 
     def close(self):
         self._scene.close()

@@ -317,14 +317,9 @@ class MinitaurEnv(gymnasium.Env):
 
     def render(self):
         base_position, _ = self._client.getBasePositionAndOrientation(self._robot_id)
-        if self.render_mode == "rgb_array":
-            return self._scene.render_orbit(base_position, CAMERA_DISTANCE_M, CAMERA_YAW_DEG,
-                                            CAMERA_PITCH_DEG, self.render_width, self.render_height)
-        if self.render_mode == "human":
-            self._scene.point_gui_camera(base_position, CAMERA_DISTANCE_M, CAMERA_YAW_DEG,
-                                         CAMERA_PITCH_DEG)
-            self._scene.wait_for_real_time(CONTROL_STEP_S)
-        return None
+        return self._scene.render_orbit_for_mode(
+            self.render_mode, base_position, CAMERA_DISTANCE_M, CAMERA_YAW_DEG, CAMERA_PITCH_DEG,
+            self.render_width, self.render_height, frame_period_s=CONTROL_STEP_S)
 
     def close(self):
         self._scene.close()

@@ -1,6 +1,8 @@
 """The minitaur (plain, duck, ball) and kuka grasping envs: real pybullet, real gymnasium."""
 
 import math
+import os
+import time
 
 import gymnasium
 import numpy as np
@@ -8,7 +10,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from custom_envs import register_envs
-from custom_envs.minitaur import MinitaurEnv
+from custom_envs.kuka_grasping import KukaGraspingEnv
+from custom_envs.minitaur import CONTROL_STEP_S, MinitaurEnv
 
 MINITAUR_IDS = ("MinitaurBulletEnv-v0", "MinitaurDuckBulletEnv-v0", "MinitaurBallBulletEnv-v0")
 KUKA_ID = "KukaBulletEnv-v0"
@@ -151,3 +154,30 @@ def test_rgb_array_frames_render_offscreen(env_id):
 def test_unknown_payload_is_rejected():
     with pytest.raises(ValueError, match="payload"):
         MinitaurEnv(payload="cat")
+
+
+@pytest.mark.parametrize("env_class", [MinitaurEnv, KukaGraspingEnv])
+def test_unknown_render_mode_is_rejected_by_name(env_class):
+    with pytest.raises(ValueError, match="got 'ansi'"):
+        env_class(render_mode="ansi")
+
+
+HAS_DISPLAY = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+@pytest.mark.skipif(HAS_DISPLAY, reason="a display exists: human mode would open a window")
+def test_minitaur_human_mode_without_display_runs_headless_at_real_time():
+    num_steps = 5
+    headless = make("MinitaurBulletEnv-v0")
+    human = make("MinitaurBulletEnv-v0", render_mode="human")  # warns and falls back to DIRECT
+    try:
+        expected = rollout(headless, seed=4, max_steps=num_steps)
+        start_s = time.monotonic()
+        got = rollout(human, seed=4, max_steps=num_steps)
+        elapsed_s = time.monotonic() - start_s
+        assert got == expected
+        # Each step's frame waits for one control step of real time after the previous frame.
+        assert elapsed_s >= num_steps * CONTROL_STEP_S
+    finally:
+        headless.close()
+        human.close()
