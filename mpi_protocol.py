@@ -6,7 +6,7 @@ and a Conclude carries the generation's fitness vector so each replica applies t
 The bytes a worker receives per generation are O(popsize), whatever the number of parameters.
 
 MPI's blocking waits spin at 100% CPU; with more ranks than cores that steals time from the
-ranks doing rollouts, so every wait here polls with a short sleep instead.
+ranks doing rollouts, so every wait here polls, sleeping between looks (0.1 ms at first, backing off to 4 ms).
 """
 
 import pickle
@@ -17,7 +17,13 @@ from typing import Any, Optional
 import numpy as np
 
 MASTER_RANK = 0
-POLL_SLEEP_S = 0.001
+POLL_SLEEP_MIN_S = 0.0001
+POLL_SLEEP_MAX_S = 0.004  # bounds the latency a message can wait unseen
+
+
+def idle_sleep(idle_polls):
+    """Sleep after `idle_polls` empty polls in a row: short at first, backing off to POLL_SLEEP_MAX_S."""
+    time.sleep(min(POLL_SLEEP_MAX_S, POLL_SLEEP_MIN_S * 2 ** min(idle_polls, 16)))
 
 
 @dataclass
@@ -46,6 +52,7 @@ class Result:
     episode_rewards: np.ndarray
     steps: int
     rollout_s: float
+    setup_s: float  # from receiving the last Conclude to starting this job (replica update, waiting); else 0
 
 
 @dataclass
@@ -98,15 +105,19 @@ class Channel:
 
     def receive(self, source=None):
         """Wait for the next message, sleeping between looks."""
+        idle_polls = 0
         while True:
             arrived = self.poll(source)
             if arrived is not None:
                 return arrived
-            time.sleep(POLL_SLEEP_S)
+            idle_sleep(idle_polls)
+            idle_polls += 1
 
     def flush(self):
         """Wait until every message sent has left this rank."""
+        idle_polls = 0
         while self._unfinished_sends:
             self._unfinished_sends = [request for request in self._unfinished_sends if not request.Test()]
             if self._unfinished_sends:
-                time.sleep(POLL_SLEEP_S)
+                idle_sleep(idle_polls)
+                idle_polls += 1

@@ -296,13 +296,16 @@ class JobDispatcher:
 
     def finish(self, interrupted):
         """Every job's Result, or None if `interrupted()` turned true first."""
+        idle_polls = 0
         while len(self.results) < self.expected:
             if interrupted():
                 return None
             arrived = self.channel.poll()
             if arrived is None:
-                time.sleep(mpi_protocol.POLL_SLEEP_S)
+                mpi_protocol.idle_sleep(idle_polls)
+                idle_polls += 1
                 continue
+            idle_polls = 0
             rank, result = arrived
             self.results.append(result)
             self._give(rank)
@@ -319,6 +322,7 @@ class GenerationSummary:
     duration_s: float
     rollout_s: float
     optimizer_s: float
+    sync_s: float
     num_workers: int
 
 
@@ -345,7 +349,7 @@ class RunRecord:
 
     HISTORY_COLUMNS = ("generation", "elapsed_s", "fitness_mean", "fitness_min", "fitness_max", "fitness_std",
                        "sigma", "steps", "steps_per_s", "episode_cap", "eval_score", "best_eval_score",
-                       "duration_s", "optimizer_s", "worker_busy")
+                       "duration_s", "optimizer_s", "sync_s", "worker_busy")
     EVALUATION_COLUMNS = ("generation", "elapsed_s", "eval_score", "eval_std", "eval_min", "eval_max",
                           "episodes", "best_eval_score", "best_eval_generation")
 
@@ -381,7 +385,7 @@ class RunRecord:
             summary.generation, elapsed_s, float(np.mean(fitness)), float(np.min(fitness)),
             float(np.max(fitness)), float(np.std(fitness)), float(evolution.optimizer.rms_stdev()),
             summary.steps, summary.steps / max(summary.duration_s, 1e-9), summary.episode_cap,
-            eval_score, evolution.best_eval_score, summary.duration_s, summary.optimizer_s,
+            eval_score, evolution.best_eval_score, summary.duration_s, summary.optimizer_s, summary.sync_s,
             summary.rollout_s / (summary.num_workers * max(summary.duration_s, 1e-9))])
 
     def save(self, evolution, elapsed_s):
@@ -471,6 +475,7 @@ def run_master(channel, settings, game):
     started_at = time.monotonic()
     recent_durations_s = collections.deque(maxlen=10)
     pending_summary = None
+    previous_conclude_s = 0.0
     reason = stop_reason(settings, evolution, None, 0.0)
     while reason is None:
         generation_started_at = time.monotonic()
@@ -487,12 +492,17 @@ def run_master(channel, settings, game):
         if results is None:
             reason = "interrupted by signal %d" % interrupted[0]
             break
+        results_done_at = time.monotonic()
         fitness, steps, episode_cap, eval_rewards = summarise(settings, results)
         eval_score = float(np.mean(eval_rewards)) if eval_rewards is not None else None
         conclude = mpi_protocol.Conclude(evolution.generation, fitness, eval_score,
                                          mean_digest(evolution.optimizer.current_param()), episode_cap)
         for rank in worker_ranks:
             channel.send(conclude, rank)
+        # The generation's synchronisation: the master until the Conclude left, then each worker
+        # until its next job started (its replica's update, the next jobs' arrival).
+        sync_s = previous_conclude_s + sum(result.setup_s for result in results) / len(worker_ranks)
+        previous_conclude_s = time.monotonic() - results_done_at
         generation = evolution.generation
         optimizer_started_at = time.monotonic()
         evolution.conclude(fitness, eval_score, episode_cap, settings.retrain)
@@ -502,7 +512,7 @@ def run_master(channel, settings, game):
         pending_summary = GenerationSummary(
             generation, fitness, steps, episode_cap, eval_rewards, duration_s,
             rollout_s=sum(result.rollout_s for result in results),
-            optimizer_s=finished_at - optimizer_started_at + ask_s, num_workers=len(worker_ranks))
+            optimizer_s=finished_at - optimizer_started_at + ask_s, sync_s=sync_s, num_workers=len(worker_ranks))
         reason = stop_reason(settings, evolution, eval_score, time.monotonic() - started_at)
     if pending_summary is not None:
         finish_generation(settings, record, evolution, pending_summary, started_at, recent_durations_s)
@@ -547,6 +557,8 @@ def run_worker(channel):
         policy = model.make_model(game)
         env = model.make_env(game)
     inbox = collections.deque()
+    concluded_at = None  # when the last Conclude arrived, until the next job starts
+    idle_polls = 0
     while True:
         # Read everything that has arrived, so a Stop behind queued jobs is seen before they run.
         arrived = channel.poll(mpi_protocol.MASTER_RANK)
@@ -556,24 +568,30 @@ def run_worker(channel):
         if any(isinstance(message, mpi_protocol.Stop) for message in inbox):
             break
         if not inbox:
-            time.sleep(mpi_protocol.POLL_SLEEP_S)
+            mpi_protocol.idle_sleep(idle_polls)
+            idle_polls += 1
             continue
+        idle_polls = 0
         message = inbox.popleft()
         if isinstance(message, mpi_protocol.Conclude):
+            concluded_at = time.perf_counter()
             digest = mean_digest(evolution.optimizer.current_param())
             if digest != message.mean_digest:
                 raise RuntimeError("the optimizer replica on rank %d diverged from the master's at generation %d"
                                    % (channel.rank, message.generation))
             evolution.conclude(message.fitness, message.eval_score, message.episode_cap, settings.retrain)
         else:
-            channel.send(run_job(channel.rank, settings, evolution, policy, env, message), mpi_protocol.MASTER_RANK)
+            setup_s = 0.0 if concluded_at is None else time.perf_counter() - concluded_at
+            concluded_at = None
+            result = run_job(channel.rank, settings, evolution, policy, env, message, setup_s)
+            channel.send(result, mpi_protocol.MASTER_RANK)
     env.close()
     channel.send(mpi_protocol.Stop("stopped"), mpi_protocol.MASTER_RANK)
     channel.flush()
     return 0
 
 
-def run_job(rank, settings, evolution, policy, env, job):
+def run_job(rank, settings, evolution, policy, env, job, setup_s):
     import model
 
     started_at = time.perf_counter()
@@ -588,7 +606,7 @@ def run_job(rank, settings, evolution, policy, env, job):
                               "evaluation episode" if job.evaluation else "candidate", job.index,
                               "s" if job.num_episode > 1 else "", seeds, type(error).__name__, error)) from error
     return mpi_protocol.Result(job.generation, job.index, job.evaluation, np.asarray(rewards, dtype=np.float64),
-                               int(np.sum(steps)), time.perf_counter() - started_at)
+                               int(np.sum(steps)), time.perf_counter() - started_at, setup_s)
 
 
 class RolloutError(RuntimeError):

@@ -5,9 +5,11 @@
 
 For each game it trains the same population (16) with 1 worker and with 2 workers and prints
 the generation throughput of each and their ratio (the issue asks for at least 1.8x on 2 cores).
-From the 2-worker run it prints the share of a generation that is not rollout work: the
-master's optimizer time and the workers' idle time (optimizer replicas, messages, the tail
-of a generation). Generation 0 (environment start-up) is left out.
+For each run it prints what share of a generation went to the master's optimizer (ask and
+tell), to synchronisation (the fitness vector's way to every replica, their updates and the
+next jobs' arrival: optimizer plus communication on the critical path), and the workers' idle
+time in all (synchronisation plus the tail of a generation, when one worker finishes its last
+episode before another). Generation 0 (environment start-up) is left out.
 """
 
 import argparse
@@ -33,7 +35,7 @@ def train(game, num_worker, num_worker_trial, generations, log_dir, extra=()):
     columns = history["columns"]
     rows = history["rows"][1:]
     return {column: np.array([row[columns.index(column)] for row in rows], dtype=float)
-            for column in ("duration_s", "optimizer_s", "worker_busy", "steps")}
+            for column in ("duration_s", "optimizer_s", "sync_s", "worker_busy", "steps")}
 
 
 def main():
@@ -42,8 +44,8 @@ def main():
     parser.add_argument("--generations", type=int, default=8)
     parser.add_argument("--population", type=int, default=16)
     args = parser.parse_args()
-    print("%-16s %8s %12s %12s %10s %12s %12s" % ("game", "workers", "s/generation", "steps/s", "speed-up",
-                                                 "optimizer %", "not rollout %"))
+    print("%-16s %8s %12s %10s %9s %12s %7s %7s" % ("game", "workers", "s/generation", "steps/s", "speed-up",
+                                                    "optimizer %", "sync %", "idle %"))
     for game in args.games:
         with tempfile.TemporaryDirectory() as log_dir:
             one = train(game, 1, args.population, args.generations, os.path.join(log_dir, "one"))
@@ -53,9 +55,11 @@ def main():
             steps_per_s = float(np.sum(run["steps"]) / np.sum(run["duration_s"]))
             speed_up = float(np.median(one["duration_s"]) / seconds)
             optimizer_share = 100 * float(np.sum(run["optimizer_s"]) / np.sum(run["duration_s"]))
+            sync_share = 100 * float(np.sum(run["sync_s"]) / np.sum(run["duration_s"]))
             idle_share = 100 * (1 - float(np.mean(run["worker_busy"])))
-            print("%-16s %8d %12.3f %12.0f %10.2f %12.2f %12.2f"
-                  % (game, workers, seconds, steps_per_s, speed_up, optimizer_share, idle_share), flush=True)
+            print("%-16s %8d %12.3f %10.0f %9.2f %12.2f %7.2f %7.2f"
+                  % (game, workers, seconds, steps_per_s, speed_up, optimizer_share, sync_share, idle_share),
+                  flush=True)
     return 0
 
 

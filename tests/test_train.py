@@ -13,7 +13,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
 GAME = "cartpole_swingup"
 QUICK = ["-e", "1", "--eval_steps", "2", "--eval_episodes", "2", "--sigma_init", "0.5"]
-VARYING_COLUMNS = {"elapsed_s", "steps_per_s", "duration_s", "optimizer_s", "worker_busy"}  # wall-clock figures differ from run to run
+VARYING_COLUMNS = {"elapsed_s", "steps_per_s", "duration_s", "optimizer_s", "sync_s", "worker_busy"}  # wall-clock figures differ from run to run
 
 
 def run_train(args, log_dir, launcher=(), timeout=240, expect_status=0):
