@@ -14,7 +14,6 @@ on the output; every such estool game is 'tanh', where the two agree.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -27,6 +26,7 @@ from collections.abc import Callable
 import gymnasium
 import numpy as np
 
+import cli
 import config
 from config import Game, UnknownGameError, get_game, silenced_stdout
 
@@ -384,7 +384,7 @@ class FrameWriter:
 
 
 def _parse_args(argv):
-    parser = argparse.ArgumentParser(
+    parser = cli.OneLineErrorParser(
         prog="model.py",
         description="Replay a trained policy: print each episode's reward and steps, "
                     "optionally show it (--render) or record it (--record).",

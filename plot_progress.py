@@ -21,6 +21,7 @@ import sys
 
 import numpy as np
 
+import cli
 from run_files import SUFFIXES
 
 HISTORY_COLUMNS = ("generation", "elapsed_s", "fitness_mean", "fitness_min", "fitness_max", "sigma")
@@ -301,7 +302,7 @@ def save_figure(figure, path: str, dpi: int = 100) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description="Plot a training run's progress (fitness, evaluations, sigma, "
+    parser = cli.OneLineErrorParser(prog="plot_progress.py", description="Plot a training run's progress (fitness, evaluations, sigma, "
                                                  "speed) from its files in log/.")
     parser.add_argument("run", nargs="?", default=None,
                         help="a run (log/GAME.OPTIMIZER.EPISODES.POP), any of its files, or a log directory "

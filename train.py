@@ -33,6 +33,7 @@ from typing import Optional
 
 import numpy as np
 
+import cli
 import config
 import es
 import mpi_launch
@@ -124,7 +125,7 @@ def value_type(field):
 
 
 def build_parser():
-    parser = argparse.ArgumentParser(
+    parser = cli.OneLineErrorParser(
         prog="train.py", description="Train a policy with evolution strategies over MPI.")
     for field in dataclasses.fields(Settings):
         meta = dict(field.metadata)
@@ -168,19 +169,45 @@ def check_settings(settings):
         raise UsageError("--cma_diagonal applies to -o cma only")
     if settings.antithetic is not None and settings.optimizer != "openes":
         raise UsageError("--antithetic applies to -o openes only (pepg and ses always sample symmetrically)")
+    if settings.sigma_decay is not None and settings.optimizer == "cma":
+        raise UsageError("--sigma_decay does not apply to -o cma, which adapts its step size itself")
+    if settings.seed_start < 0:
+        raise UsageError("--seed_start must be zero or positive, got %d" % settings.seed_start)
     if settings.resume and settings.fresh:
         raise UsageError("--resume and --fresh contradict each other: pick one")
     try:
         game = config.get_game(settings.game)
     except config.UnknownGameError as error:
         raise UsageError(str(error)) from None
+    try:
+        os.makedirs(settings.log_dir, exist_ok=True)
+    except OSError as error:
+        raise UsageError("cannot create --log_dir %s (%s)" % (settings.log_dir, error.strerror)) from None
+    if not os.access(settings.log_dir, os.W_OK):
+        raise UsageError("--log_dir %s is not writable: pick another directory" % settings.log_dir)
     checkpoint = run_files.run_paths(settings.log_dir, settings.run_name)["checkpoint"]
-    if settings.resume and not os.path.exists(checkpoint):
-        raise UsageError("no checkpoint %s to resume: run without --resume to start it" % checkpoint)
-    if not settings.resume and not settings.fresh and os.path.exists(checkpoint):
+    if settings.resume:
+        check_resumable(checkpoint, game)
+    elif not settings.fresh and os.path.exists(checkpoint):
         raise UsageError("%s already holds this run: add --resume to continue it or --fresh to start over"
                          % checkpoint)
     return game
+
+
+def check_resumable(checkpoint, game):
+    """Refuse, in one line, a checkpoint that is missing, unreadable or for another network."""
+    if not os.path.exists(checkpoint):
+        raise UsageError("no checkpoint %s to resume: run without --resume to start it" % checkpoint)
+    try:
+        saved = run_files.read_checkpoint(checkpoint)
+        saved_params = len(saved["evolution"].optimizer.current_param())
+    except run_files.CheckpointError as error:
+        raise UsageError(str(error)) from None
+    except (KeyError, AttributeError, TypeError):
+        raise UsageError("%s is not a checkpoint of train.py: start over with --fresh" % checkpoint) from None
+    if saved_params != game.param_count:
+        raise UsageError("%s holds %d parameters but %s's network has %d: start over with --fresh"
+                         % (checkpoint, saved_params, game.name, game.param_count))
 
 
 def episode_job_seed(run_seed, stream, generation, index):

@@ -85,12 +85,25 @@ def test_resumed_history_equals_the_uninterrupted_one(tmp_path):
     ([GAME, "-n", "0"], "--num_worker"),
     ([GAME, "--sigma_init", "-1"], "--sigma_init"),
     ([GAME, "--resume"], "no checkpoint"),
+    ([GAME, "--sigma_decay", "0.99"], "does not apply to -o cma"),
+    ([GAME, "-o", "cma", "--antithetic"], "--antithetic"),
+    ([GAME, "-s", "-4"], "--seed_start"),
+    ([GAME, "--generations", "0"], "--generations"),
+    ([GAME, "-n", "lots"], "invalid int value"),
 ])
 def test_usage_errors_are_one_line_with_status_2(tmp_path, args, message):
     completed = run_train(args, tmp_path, expect_status=2, timeout=60)
     assert message in completed.stderr
     assert "Traceback" not in completed.stderr
     assert len(completed.stderr.strip().splitlines()) == 1
+
+
+def test_a_corrupt_checkpoint_is_refused_in_one_line(tmp_path):
+    with open(os.path.join(tmp_path, "%s.cma.1.32.state.pkl" % GAME), "wb") as stream:
+        stream.write(b"not a pickle at all")
+    completed = run_train([GAME, "-n", "2", "-t", "16", "--resume"], tmp_path, expect_status=2, timeout=60)
+    assert "cannot read checkpoint" in completed.stderr and "--fresh" in completed.stderr
+    assert "Traceback" not in completed.stderr and len(completed.stderr.strip().splitlines()) == 1
 
 
 def test_a_failing_environment_ends_the_job_quickly_with_its_seed(tmp_path):
