@@ -58,6 +58,16 @@ def rank_environment():
     return env
 
 
+def _terminate_with_parent():
+    """In the child, before exec: if the launcher dies (even by SIGKILL), mpiexec gets SIGTERM (Linux)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: the run survives its launcher, as under a plain mpiexec
+
+
 def run_under_mpiexec(num_ranks, command):
     """Run `command` as `num_ranks` MPI ranks and return its exit status.
 
@@ -65,7 +75,8 @@ def run_under_mpiexec(num_ranks, command):
     us; mpiexec forwards SIGINT and SIGTERM to every rank, where the master saves and stops.
     """
     argv = [find_mpiexec(), "-n", str(num_ranks)] + list(command)
-    child = subprocess.Popen(argv, env=rank_environment(), start_new_session=True)
+    child = subprocess.Popen(argv, env=rank_environment(), start_new_session=True,
+                             preexec_fn=_terminate_with_parent)
 
     def forward(signum, _frame):
         child.send_signal(signum)

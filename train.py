@@ -185,6 +185,10 @@ def check_settings(settings):
         raise UsageError("cannot create --log_dir %s (%s)" % (settings.log_dir, error.strerror)) from None
     if not os.access(settings.log_dir, os.W_OK):
         raise UsageError("--log_dir %s is not writable: pick another directory" % settings.log_dir)
+    try:
+        new_evolution(settings, game)
+    except ValueError as error:  # settings the optimizer itself refuses, e.g. no elite in a tiny population
+        raise UsageError("-o %s: %s: change -n, -t or the optimizer's settings" % (settings.optimizer, error)) from None
     checkpoint = run_files.run_paths(settings.log_dir, settings.run_name)["checkpoint"]
     if settings.resume:
         check_resumable(checkpoint, game)

@@ -57,12 +57,15 @@ def test_short_run_writes_all_four_files(tmp_path):
 
 def test_history_does_not_depend_on_the_layout(tmp_path):
     histories = []
-    layouts = [(["-n", "1", "-t", "8"], ()), (["-n", "2", "-t", "4"], ()), (["-n", "4", "-t", "2"], (MPIEXEC, "-n", "3"))]
+    layouts = [(["-n", "1", "-t", "8"], ()), (["-n", "2", "-t", "4"], ()),
+               (["-n", "4", "-t", "2"], (MPIEXEC, "-n", "3")),  # 2 workers given, 4 asked for
+               (["-n", "2", "-t", "4"], (MPIEXEC,))]  # `mpirun python train.py`: one rank, which launches
+
     for index, (layout, launcher) in enumerate(layouts):
         log_dir = tmp_path / str(index)
         run_train([GAME, "-o", "openes", "--generations", "3", "-s", "7"] + layout + QUICK, log_dir, launcher)
         histories.append(comparable(load(log_dir, "%s.openes.1.8" % GAME, ".hist.json")))
-    assert histories[0] == histories[1] == histories[2]
+    assert histories[0] == histories[1] == histories[2] == histories[3]
     assert len(histories[0]) == 3
 
 
@@ -80,6 +83,24 @@ def test_resumed_history_equals_the_uninterrupted_one(tmp_path):
     assert load(tmp_path / "straight", name, ".json")["params"] == load(tmp_path / "resumed", name, ".json")["params"]
 
 
+@pytest.mark.parametrize("optimizer", ["cma", "pepg", "ses", "openes", "ga"])
+def test_retrain_returns_to_the_best_evaluated_mean(optimizer):
+    import numpy as np
+
+    import es
+    import train
+
+    evolution = train.Evolution(es.make_optimizer(optimizer, 6, 16, seed=2))
+    fitness = np.arange(16, dtype=float)
+    evolution.conclude(fitness, 10.0, -1, retrain=True)  # the first evaluation is the best so far
+    best = evolution.best_eval_params.copy()
+    evolution.conclude(fitness, 5.0, -1, retrain=True)   # a worse one: back to the best mean
+    assert np.array_equal(evolution.optimizer.current_param(), best)
+    evolution.conclude(fitness, 4.0, -1, retrain=False)  # without --retrain the update stands
+    assert not np.array_equal(evolution.optimizer.current_param(), best)
+    assert evolution.best_eval_score == 10.0 and evolution.best_eval_generation == 0
+
+
 @pytest.mark.parametrize("args, message", [
     (["no_such_game"], "unknown game"),
     ([GAME, "-n", "0"], "--num_worker"),
@@ -90,6 +111,7 @@ def test_resumed_history_equals_the_uninterrupted_one(tmp_path):
     ([GAME, "-s", "-4"], "--seed_start"),
     ([GAME, "--generations", "0"], "--generations"),
     ([GAME, "-n", "lots"], "invalid int value"),
+    ([GAME, "-o", "ga", "-n", "2", "-t", "4"], "keeps no member"),
 ])
 def test_usage_errors_are_one_line_with_status_2(tmp_path, args, message):
     completed = run_train(args, tmp_path, expect_status=2, timeout=60)
