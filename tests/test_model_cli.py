@@ -121,6 +121,21 @@ def test_record_gif_of_bullet_racecar(tmp_path):
     frames = imageio.v3.imread(out)
     assert 1 < frames.shape[0] <= 5
     assert frames.std() > 1.0
+    red, green, blue = (frames[..., channel].astype(int) for channel in range(3))
+    car = (blue > red + 50) & (blue > green + 50)  # the blue MIT racecar
+    ball = (abs(red - green) < 12) & (abs(green - blue) < 12) & (green < 60)  # the ball's black squares
+    assert (car.sum(axis=(1, 2)) > 20).all(), "the car is not in every frame"
+    assert (ball.sum(axis=(1, 2)) > 50).all(), "the ball is not in every frame"
+
+
+def test_record_mp4_of_bullet_ant(tmp_path):
+    path = write_json(tmp_path / "ant.json", random_params("bullet_ant", stdev=0.1))
+    out = tmp_path / "ant.mp4"
+    result = run_cli("bullet_ant", path, "--record", out, "--max_steps", "8")
+    assert result.returncode == 0, result.stderr
+    frames = imageio.v3.imread(out, plugin="FFMPEG")
+    assert frames.shape[0] == 9 and frames.shape[-1] == 3
+    assert frames.std() > 1.0
 
 
 def test_record_mp4(swingup_file, tmp_path):
