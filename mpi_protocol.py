@@ -4,6 +4,8 @@ Every rank keeps an identical replica of the optimizer (see train.Evolution), so
 never travel: a Job names a candidate by index, a Result returns its fitness and step count,
 and a Conclude carries the generation's fitness vector so each replica applies the same update.
 The bytes a worker receives per generation are O(popsize), whatever the number of parameters.
+Replicas agree bit for bit on one numpy/BLAS build; where machines differ, a worker whose
+candidates' digest disagrees with the master's gets the master's state (Resync) instead.
 
 MPI's blocking waits spin at 100% CPU; with more ranks than cores that steals time from the
 ranks doing rollouts, so every wait here polls, sleeping between looks (0.1 ms at first, backing off to 4 ms).
@@ -34,14 +36,32 @@ class Start:
 
 
 @dataclass
+class ResyncRequest:
+    """Worker to master: my replica's candidates differ from yours (`generation`); send me your state."""
+    generation: int
+
+
+@dataclass
+class Resync:
+    """Master to worker: the pickled replicated state at the start of `generation`."""
+    generation: int
+    evolution_pickle: bytes
+
+
+@dataclass
 class Job:
-    """Evaluate candidate `index` of `generation` (or the distribution mean if `evaluation`)."""
+    """Evaluate candidate `index` of `generation` (or the distribution mean if `evaluation`).
+
+    `state_digest` is the master's digest of the generation's candidates and mean: a worker whose
+    replica disagrees asks to be resynchronised before it evaluates anything.
+    """
     generation: int
     index: int
     seed: int
     num_episode: int
     evaluation: bool
     max_len: int
+    state_digest: str
 
 
 @dataclass
@@ -57,11 +77,10 @@ class Result:
 
 @dataclass
 class Conclude:
-    """End of a generation: every replica applies the same update. `mean_digest` checks the replicas agree."""
+    """End of a generation: every replica applies the same update."""
     generation: int
     fitness: np.ndarray
     eval_score: Optional[float]
-    mean_digest: str
     episode_cap: int
 
 

@@ -23,6 +23,7 @@ import collections
 import dataclasses
 import hashlib
 import math
+import pickle
 import platform
 import signal
 import sys
@@ -43,6 +44,7 @@ import run_files
 OPTIMIZERS = ("cma", "pepg", "ses", "openes", "ga")
 TRAIN_STREAM, EVAL_STREAM = 0, 1
 JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
+PERTURB_REPLICA_VARIABLE = "TRAIN_TEST_PERTURB_REPLICA_OF_RANK"  # tests: make one worker's replica drift
 
 
 class UsageError(Exception):
@@ -204,10 +206,10 @@ def check_resumable(checkpoint, game):
         raise UsageError("no checkpoint %s to resume: run without --resume to start it" % checkpoint)
     try:
         saved = run_files.read_checkpoint(checkpoint)
-        saved_params = len(saved["evolution"].optimizer.current_param())
+        saved_params = len(pickle.loads(saved["evolution"]).optimizer.current_param())
     except run_files.CheckpointError as error:
         raise UsageError(str(error)) from None
-    except (KeyError, AttributeError, TypeError):
+    except (KeyError, AttributeError, TypeError, pickle.UnpicklingError):
         raise UsageError("%s is not a checkpoint of train.py: start over with --fresh" % checkpoint) from None
     if saved_params != game.param_count:
         raise UsageError("%s holds %d parameters but %s's network has %d: start over with --fresh"
@@ -220,8 +222,11 @@ def episode_job_seed(run_seed, stream, generation, index):
     return int(words[0]) << 32 | int(words[1])
 
 
-def mean_digest(params):
-    return hashlib.blake2b(np.ascontiguousarray(params, dtype=np.float64).tobytes(), digest_size=8).hexdigest()
+def arrays_digest(*arrays):
+    digest = hashlib.blake2b(digest_size=8)
+    for array in arrays:
+        digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
+    return digest.hexdigest()
 
 
 class Evolution:
@@ -235,10 +240,11 @@ class Evolution:
         self.best_eval_generation = None
         self.episode_cap = -1
         self._solutions = None
+        self._state_digest = None
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        state["_solutions"] = None  # a checkpoint is taken between generations
+        state["_solutions"] = state["_state_digest"] = None  # a checkpoint is taken between generations
         return state
 
     def candidates(self):
@@ -249,6 +255,12 @@ class Evolution:
 
     def params_for(self, job):
         return self.optimizer.current_param() if job.evaluation else self.candidates()[job.index]
+
+    def state_digest(self):
+        """A digest of everything a job of this generation is built from: the candidates and the mean."""
+        if self._state_digest is None:
+            self._state_digest = arrays_digest(self.candidates(), self.optimizer.current_param())
+        return self._state_digest
 
     def conclude(self, fitness, eval_score, episode_cap, retrain):
         """Apply the generation's results; the same inputs give the same state on every rank."""
@@ -264,7 +276,7 @@ class Evolution:
                 self.optimizer.set_mu(self.best_eval_params)
         self.episode_cap = episode_cap
         self.generation += 1
-        self._solutions = None
+        self._solutions = self._state_digest = None
 
 
 def new_evolution(settings, game):
@@ -289,17 +301,18 @@ def new_evolution(settings, game):
 def plan_jobs(settings, evolution):
     """The jobs of the next generation: every candidate, then the mean's evaluation when due."""
     generation = evolution.generation
+    digest = evolution.state_digest()
     jobs = []
     for index in range(settings.popsize):
         seed_index = 0 if settings.common_seeds else index
         jobs.append(mpi_protocol.Job(generation, index,
                                      episode_job_seed(settings.seed_start, TRAIN_STREAM, generation, seed_index),
-                                     settings.num_episode, False, evolution.episode_cap))
+                                     settings.num_episode, False, evolution.episode_cap, digest))
     if generation % settings.eval_steps == settings.eval_steps - 1:
         for episode in range(settings.eval_episodes):
             jobs.append(mpi_protocol.Job(generation, episode,
                                          episode_job_seed(settings.seed_start, EVAL_STREAM, generation, episode),
-                                         1, True, -1))
+                                         1, True, -1, digest))
     return jobs
 
 
@@ -312,8 +325,12 @@ class JobDispatcher:
         self.waiting = collections.deque()
         self.results = []
         self.expected = 0
+        self.generation_state = None
+        self.resyncs = 0
 
-    def start(self, jobs):
+    def start(self, jobs, generation_state):
+        """Hand out `jobs`; `generation_state` (pickled Evolution, before its ask) answers resync requests."""
+        self.generation_state = generation_state
         self.waiting = collections.deque(jobs)
         self.results = []
         self.expected = len(jobs)
@@ -337,8 +354,12 @@ class JobDispatcher:
                 idle_polls += 1
                 continue
             idle_polls = 0
-            rank, result = arrived
-            self.results.append(result)
+            rank, message = arrived
+            if isinstance(message, mpi_protocol.ResyncRequest):
+                self.channel.send(mpi_protocol.Resync(message.generation, self.generation_state), rank)
+                self.resyncs += 1
+                continue
+            self.results.append(message)
             self._give(rank)
         return self.results
 
@@ -419,10 +440,10 @@ class RunRecord:
             eval_score, evolution.best_eval_score, summary.duration_s, summary.optimizer_s, summary.sync_s,
             summary.rollout_s / (summary.num_workers * max(summary.duration_s, 1e-9))])
 
-    def save(self, evolution, elapsed_s):
+    def save(self, evolution, evolution_pickle, elapsed_s):
         """Checkpoint first: it alone restores a run, and every JSON can be rebuilt from it."""
         run_files.write_checkpoint(self.paths["checkpoint"], {
-            "settings": self.settings, "evolution": evolution, "history_rows": self.history_rows,
+            "settings": self.settings, "evolution": evolution_pickle, "history_rows": self.history_rows,
             "evaluation_rows": self.evaluation_rows, "elapsed_s": elapsed_s})
         meta = self.describe(evolution)
         run_files.write_json(self.paths["current"], {
@@ -487,7 +508,7 @@ def run_master(channel, settings, game):
         stop_settings = {name: getattr(settings, name) for name in STOP_SETTINGS}
         settings = dataclasses.replace(saved["settings"], resume=True, **stop_settings)
         record.settings = settings
-        evolution = saved["evolution"]
+        evolution = pickle.loads(saved["evolution"])
         record.history_rows = saved["history_rows"]
         record.evaluation_rows = saved["evaluation_rows"]
         record.elapsed_before_s = saved["elapsed_s"]
@@ -510,15 +531,16 @@ def run_master(channel, settings, game):
     reason = stop_reason(settings, evolution, None, 0.0)
     while reason is None:
         generation_started_at = time.monotonic()
-        dispatcher.start(plan_jobs(settings, evolution))
-        # While the workers roll out: record the last generation (before the ask below changes
-        # the optimizer's state, so the checkpoint sits exactly between generations), then ask.
-        if pending_summary is not None:
-            finish_generation(settings, record, evolution, pending_summary, started_at, recent_durations_s)
-            pending_summary = None
-        ask_started_at = time.monotonic()
+        # The state between generations, before this generation's ask: the checkpoint of the
+        # last generation and the answer to a worker whose replica disagrees.
+        generation_state = pickle.dumps(evolution, protocol=pickle.HIGHEST_PROTOCOL)
         evolution.candidates()
-        ask_s = time.monotonic() - ask_started_at
+        ask_s = time.monotonic() - generation_started_at
+        dispatcher.start(plan_jobs(settings, evolution), generation_state)
+        if pending_summary is not None:  # recorded while the workers roll out
+            finish_generation(settings, record, evolution, generation_state, pending_summary, started_at,
+                              recent_durations_s)
+            pending_summary = None
         results = dispatcher.finish(lambda: bool(interrupted))
         if results is None:
             reason = "interrupted by signal %d" % interrupted[0]
@@ -526,8 +548,7 @@ def run_master(channel, settings, game):
         results_done_at = time.monotonic()
         fitness, steps, episode_cap, eval_rewards = summarise(settings, results)
         eval_score = float(np.mean(eval_rewards)) if eval_rewards is not None else None
-        conclude = mpi_protocol.Conclude(evolution.generation, fitness, eval_score,
-                                         mean_digest(evolution.optimizer.current_param()), episode_cap)
+        conclude = mpi_protocol.Conclude(evolution.generation, fitness, eval_score, episode_cap)
         for rank in worker_ranks:
             channel.send(conclude, rank)
         # The generation's synchronisation: the master until the Conclude left, then each worker
@@ -545,8 +566,12 @@ def run_master(channel, settings, game):
             rollout_s=sum(result.rollout_s for result in results),
             optimizer_s=finished_at - optimizer_started_at + ask_s, sync_s=sync_s, num_workers=len(worker_ranks))
         reason = stop_reason(settings, evolution, eval_score, time.monotonic() - started_at)
+    if dispatcher.resyncs:
+        print("resynchronised a worker's optimizer replica %d time(s): its numpy/BLAS results differ from rank 0's"
+              % dispatcher.resyncs, flush=True)
     if pending_summary is not None:
-        finish_generation(settings, record, evolution, pending_summary, started_at, recent_durations_s)
+        finish_generation(settings, record, evolution, pickle.dumps(evolution, protocol=pickle.HIGHEST_PROTOCOL),
+                          pending_summary, started_at, recent_durations_s)
     stop_workers(channel, reason)
     if evolution.generation > 0:
         print("stopped: %s; generation %d is saved in %s (continue with --resume)"
@@ -556,12 +581,12 @@ def run_master(channel, settings, game):
     return 0
 
 
-def finish_generation(settings, record, evolution, summary, started_at, recent_durations_s):
-    """Log and checkpoint a concluded generation."""
+def finish_generation(settings, record, evolution, evolution_pickle, summary, started_at, recent_durations_s):
+    """Log and checkpoint a concluded generation; `evolution_pickle` is its state before the next ask."""
     invocation_elapsed_s = time.monotonic() - started_at
     elapsed_s = record.elapsed_before_s + invocation_elapsed_s
     record.add(summary, evolution, elapsed_s)
-    record.save(evolution, elapsed_s)
+    record.save(evolution, evolution_pickle, elapsed_s)
     print(progress_line(settings, record, evolution, recent_durations_s, invocation_elapsed_s), flush=True)
 
 
@@ -581,6 +606,8 @@ def run_worker(channel):
         channel.flush()
         return 0
     settings, evolution = start.settings, start.evolution
+    if os.environ.get(PERTURB_REPLICA_VARIABLE) == str(channel.rank):  # fault injection for the tests
+        evolution.optimizer.set_mu(evolution.optimizer.current_param() + 1e-9)
     with config.silenced_stdout(descriptors=(2,)):  # pybullet's build-time banner, once per rank
         import model
 
@@ -606,20 +633,39 @@ def run_worker(channel):
         message = inbox.popleft()
         if isinstance(message, mpi_protocol.Conclude):
             concluded_at = time.perf_counter()
-            digest = mean_digest(evolution.optimizer.current_param())
-            if digest != message.mean_digest:
-                raise RuntimeError("the optimizer replica on rank %d diverged from the master's at generation %d"
-                                   % (channel.rank, message.generation))
             evolution.conclude(message.fitness, message.eval_score, message.episode_cap, settings.retrain)
-        else:
-            setup_s = 0.0 if concluded_at is None else time.perf_counter() - concluded_at
-            concluded_at = None
-            result = run_job(channel.rank, settings, evolution, policy, env, message, setup_s)
-            channel.send(result, mpi_protocol.MASTER_RANK)
+            continue
+        if evolution.state_digest() != message.state_digest:
+            resynchronised = resynchronise(channel, message, inbox)
+            if resynchronised is None:
+                break  # the master stopped the run meanwhile
+            evolution = resynchronised
+        setup_s = 0.0 if concluded_at is None else time.perf_counter() - concluded_at
+        concluded_at = None
+        result = run_job(channel.rank, settings, evolution, policy, env, message, setup_s)
+        channel.send(result, mpi_protocol.MASTER_RANK)
     env.close()
     channel.send(mpi_protocol.Stop("stopped"), mpi_protocol.MASTER_RANK)
     channel.flush()
     return 0
+
+
+def resynchronise(channel, job, inbox):
+    """The master's replica for `job`'s generation, or None if the run stops first."""
+    channel.send(mpi_protocol.ResyncRequest(job.generation), mpi_protocol.MASTER_RANK)
+    while True:
+        _, message = channel.receive(mpi_protocol.MASTER_RANK)
+        if isinstance(message, mpi_protocol.Resync):
+            break
+        if isinstance(message, mpi_protocol.Stop):
+            inbox.appendleft(message)
+            return None
+        inbox.append(message)  # jobs queued behind the one that waits
+    evolution = pickle.loads(message.evolution_pickle)
+    if evolution.state_digest() != job.state_digest:
+        raise RuntimeError("rank %d cannot reproduce the master's candidates of generation %d even from its state"
+                           % (channel.rank, job.generation))
+    return evolution
 
 
 def run_job(rank, settings, evolution, policy, env, job, setup_s):

@@ -44,13 +44,12 @@ def master(channel):
                 channel.send(mpi_protocol.Start(settings, evolution), rank)
             dispatcher = train.JobDispatcher(channel, worker_ranks)
             for _ in range(GENERATIONS):
-                dispatcher.start(train.plan_jobs(settings, evolution))
+                dispatcher.start(train.plan_jobs(settings, evolution), None)
                 results = dispatcher.finish(lambda: False)
                 fitness = np.empty(POPSIZE)
                 for result in results:
                     fitness[result.index] = result.episode_rewards[0]
-                conclude = mpi_protocol.Conclude(evolution.generation, fitness, None,
-                                                 train.mean_digest(evolution.optimizer.current_param()), -1)
+                conclude = mpi_protocol.Conclude(evolution.generation, fitness, None, -1)
                 for rank in worker_ranks:
                     channel.send(conclude, rank)
                 evolution.conclude(fitness, None, -1, False)
@@ -85,12 +84,12 @@ def worker(channel):
             if isinstance(message, mpi_protocol.Stop):
                 break
             if isinstance(message, mpi_protocol.Conclude):
-                assert train.mean_digest(evolution.optimizer.current_param()) == message.mean_digest
                 evolution.conclude(message.fitness, None, -1, False)
                 continue
+            assert evolution.state_digest() == message.state_digest
             params = evolution.params_for(message)
             fitness = -float(np.sum((params - 0.5) ** 2))
-            channel.send(mpi_protocol.Result(message.generation, message.index, False, np.array([fitness]), 1, 0.0), 0)
+            channel.send(mpi_protocol.Result(message.generation, message.index, False, np.array([fitness]), 1, 0.0, 0.0), 0)
         generation_bytes = channel.bytes_received - start_bytes
         channel.send((start_bytes, generation_bytes), 0)
         channel.bytes_received = 0

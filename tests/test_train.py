@@ -69,6 +69,16 @@ def test_history_does_not_depend_on_the_layout(tmp_path):
     assert len(histories[0]) == 3
 
 
+def test_a_drifting_replica_is_resynchronised_and_changes_nothing(tmp_path, monkeypatch):
+    arguments = [GAME, "-o", "cma", "-n", "2", "-t", "4", "--generations", "3", "-s", "5"] + QUICK
+    run_train(arguments, tmp_path / "plain")
+    monkeypatch.setenv("TRAIN_TEST_PERTURB_REPLICA_OF_RANK", "2")
+    drifted = run_train(arguments, tmp_path / "drifted")
+    assert "resynchronised a worker's optimizer replica 1 time(s)" in drifted.stdout
+    name = "%s.cma.1.8" % GAME
+    assert comparable(load(tmp_path / "plain", name, ".hist.json")) == comparable(load(tmp_path / "drifted", name, ".hist.json"))
+
+
 def test_resumed_history_equals_the_uninterrupted_one(tmp_path):
     common = [GAME, "-o", "cma", "-n", "2", "-t", "4", "-s", "3"] + QUICK
     run_train(common + ["--generations", "5"], tmp_path / "straight")
