@@ -221,7 +221,7 @@ def make_env(game: Game, render_mode: str | None = None):
     kwargs = game.env_kwargs_dict
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
-    with silenced_stdout():
+    with silenced_stdout(descriptors=(1, 2)):  # pybullet's argv[0]= and build-time banner
         env = gymnasium.make(spec, max_episode_steps=game.max_steps, disable_env_checker=True, **kwargs)
         if type(env.unwrapped).__name__ == "BipedalWalker":
             env = FreshBox2DWorld(env)
@@ -443,8 +443,9 @@ def main(argv=None) -> int:
     except (UsageError, UnknownGameError, ParamFileError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    if info.get("game") not in (None, game.name):
-        print(f"note: {args.file} says it was written for game {info['game']!r}", file=sys.stderr)
+    written_for = (info.get("meta") or {}).get("game", {}).get("name")
+    if written_for not in (None, game.name):
+        print(f"note: {args.file} was trained on {written_for!r}, replayed here on {game.name!r}", file=sys.stderr)
 
     model = make_model(game)
     model.set_model_params(params)
@@ -454,8 +455,13 @@ def main(argv=None) -> int:
     writer = None
     frame_callback = None
     if args.record:
-        os.makedirs(os.path.dirname(os.path.abspath(args.record)), exist_ok=True)
-        writer = FrameWriter(args.record, fps)
+        try:
+            os.makedirs(os.path.dirname(os.path.abspath(args.record)), exist_ok=True)
+            writer = FrameWriter(args.record, fps)
+        except OSError as error:
+            print(f"error: cannot write {args.record} ({error.strerror or error}): pick another path",
+                  file=sys.stderr)
+            return 2
         frame_callback = lambda: writer.append(env.render())  # noqa: E731
     elif args.render:
         frame_callback = _wall_clock_pacer(fps)
