@@ -390,6 +390,9 @@ def summarise(settings, results):
         rewards = result.episode_rewards
         fitness[result.index] = np.min(rewards) if settings.batch_mode == "min" else np.mean(rewards)
         train_steps[result.index] = result.steps
+    if not np.isfinite(fitness).all():
+        print("warning: %d candidate(s) of this generation gave non-finite rewards; they rank last"
+              % np.count_nonzero(~np.isfinite(fitness)), file=sys.stderr, flush=True)
     mean_episode_steps = train_steps.sum() / (settings.popsize * settings.num_episode)
     episode_cap = 2 * int(mean_episode_steps + 1.0) if settings.cap_time else -1
     total_steps = int(sum(result.steps for result in results))
@@ -433,9 +436,10 @@ class RunRecord:
                 summary.generation, elapsed_s, eval_score, float(np.std(summary.eval_rewards)),
                 float(np.min(summary.eval_rewards)), float(np.max(summary.eval_rewards)),
                 len(summary.eval_rewards), evolution.best_eval_score, evolution.best_eval_generation])
+        finite = fitness[np.isfinite(fitness)] if np.isfinite(fitness).any() else np.array([math.nan])
         self.history_rows.append([
-            summary.generation, elapsed_s, float(np.mean(fitness)), float(np.min(fitness)),
-            float(np.max(fitness)), float(np.std(fitness)), float(evolution.optimizer.rms_stdev()),
+            summary.generation, elapsed_s, float(np.mean(finite)), float(np.min(finite)),
+            float(np.max(finite)), float(np.std(finite)), float(evolution.optimizer.rms_stdev()),
             summary.steps, summary.steps / max(summary.duration_s, 1e-9), summary.episode_cap,
             eval_score, evolution.best_eval_score, summary.duration_s, summary.optimizer_s, summary.sync_s,
             summary.rollout_s / (summary.num_workers * max(summary.duration_s, 1e-9))])
@@ -676,6 +680,9 @@ def run_job(rank, settings, evolution, policy, env, job, setup_s):
         policy.set_model_params(evolution.params_for(job))
         rewards, steps = model.simulate(policy, env, num_episode=job.num_episode, seed=job.seed,
                                         train_mode=not job.evaluation, max_len=job.max_len)
+    except model.NonFiniteError:
+        # A candidate that drives the physics to NaN is a bad candidate, not a broken run: it ranks last.
+        rewards, steps = [math.nan] * job.num_episode, [0]
     except Exception as error:
         seeds = ", ".join(str(model.episode_seed(job.seed, episode)) for episode in range(job.num_episode))
         raise RolloutError("rank %d failed in %s, generation %d, %s %d, episode seed%s %s: %s: %s"

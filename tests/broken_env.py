@@ -24,3 +24,24 @@ class BrokenAfterSteps(gymnasium.Env):
 
 
 gymnasium.register(id="BrokenAfterSteps-v0", entry_point=BrokenAfterSteps, max_episode_steps=100)
+
+
+class NaNRewardSometimes(gymnasium.Env):
+    """Returns a NaN reward in about half of its episodes (decided by the episode's seed)."""
+
+    observation_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.steps = 0
+        self.poisoned = self.np_random.random() < 0.5
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        self.steps += 1
+        reward = float("nan") if self.poisoned and self.steps == 2 else float(action[0])
+        return np.zeros(2, np.float32), reward, self.steps >= 5, False, {}
+
+
+gymnasium.register(id="NaNRewardSometimes-v0", entry_point=NaNRewardSometimes)

@@ -195,6 +195,15 @@ def rank_process(launcher_pid, rank):
     raise AssertionError("rank %d not found below pid %d" % (rank, launcher_pid))
 
 
+def test_candidates_with_non_finite_rewards_rank_last_and_the_run_goes_on(tmp_path):
+    completed = run_train(["tests.broken_env:NaNRewardSometimes-v0", "-n", "2", "-t", "4", "--generations", "3"]
+                          + QUICK, tmp_path)
+    assert "non-finite rewards; they rank last" in completed.stderr
+    history = load(tmp_path, "tests.broken_env:NaNRewardSometimes-v0.cma.1.8", ".hist.json")
+    assert len(history["rows"]) == 3
+    assert all(isinstance(row[history["columns"].index("fitness_mean")], float) for row in history["rows"])
+
+
 def test_a_killed_worker_ends_the_job_and_leaves_valid_files(tmp_path, uninterrupted_history):
     process = start_training_and_wait_for_a_generation(tmp_path)
     name = "%s.cma.1.8" % GAME
