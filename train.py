@@ -22,6 +22,7 @@ import argparse
 import collections
 import dataclasses
 import hashlib
+import importlib.metadata
 import math
 import pickle
 import platform
@@ -371,6 +372,7 @@ class GenerationSummary:
     steps: int
     episode_cap: int
     eval_rewards: Optional[np.ndarray]
+    eval_score: Optional[float]
     duration_s: float
     rollout_s: float
     optimizer_s: float
@@ -399,6 +401,17 @@ def summarise(settings, results):
     return fitness, total_steps, episode_cap, (np.array(eval_rewards) if eval_rewards else None)
 
 
+def package_versions():
+    """The versions a run's results depend on, for its files' meta block."""
+    versions = {"python": platform.python_version()}
+    for package in ("numpy", "cma", "gymnasium", "pybullet", "Box2D", "mpi4py"):
+        try:
+            versions[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            versions[package] = None
+    return versions
+
+
 class RunRecord:
     """The master's account of a run: rows for log/ and the checkpoint that restores it."""
 
@@ -415,23 +428,22 @@ class RunRecord:
         self.history_rows = []
         self.evaluation_rows = []
         self.elapsed_before_s = 0.0
+        self.versions = package_versions()
 
     def describe(self, evolution):
         return {
             "run": self.settings.run_name,
-            "game": dataclasses.asdict(self.game) if dataclasses.is_dataclass(self.game) else str(self.game),
+            "game": dataclasses.asdict(self.game),
             "param_count": self.game.param_count,
             "settings": dataclasses.asdict(self.settings),
             "generations_completed": evolution.generation,
-            "versions": {"python": platform.python_version(), "numpy": np.__version__},
+            "versions": self.versions,
             "written_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
 
     def add(self, summary, evolution, elapsed_s):
-        fitness = summary.fitness
-        eval_score = None
+        fitness, eval_score = summary.fitness, summary.eval_score
         if summary.eval_rewards is not None:
-            eval_score = float(np.mean(summary.eval_rewards))
             self.evaluation_rows.append([
                 summary.generation, elapsed_s, eval_score, float(np.std(summary.eval_rewards)),
                 float(np.min(summary.eval_rewards)), float(np.max(summary.eval_rewards)),
@@ -566,7 +578,7 @@ def run_master(channel, settings, game):
         duration_s = finished_at - generation_started_at
         recent_durations_s.append(duration_s)
         pending_summary = GenerationSummary(
-            generation, fitness, steps, episode_cap, eval_rewards, duration_s,
+            generation, fitness, steps, episode_cap, eval_rewards, eval_score, duration_s,
             rollout_s=sum(result.rollout_s for result in results),
             optimizer_s=finished_at - optimizer_started_at + ask_s, sync_s=sync_s, num_workers=len(worker_ranks))
         reason = stop_reason(settings, evolution, eval_score, time.monotonic() - started_at)
