@@ -32,10 +32,11 @@ import numpy as np
 import pybullet_data
 from gymnasium import spaces
 
-from custom_envs.bullet_scene import BulletScene, check_render_mode
+from custom_envs.bullet_scene import BulletScene, check_render_mode, configure_physics
 
 TIME_STEP_S = 0.01
 GRAVITY_M_S2 = 10.0
+PYBULLET_DEFAULT_SOLVER_ITERATIONS = 50
 PHYSICS_STEPS_PER_ACTION = 50
 # The old env stopped when its counter exceeded 1000; counting as it did, that is 1002 steps.
 PHYSICS_STEPS_PER_EPISODE = 1002
@@ -171,8 +172,9 @@ class RacecarEnv(gymnasium.Env):
 
     def _build_scene(self, client) -> None:
         data_path = pybullet_data.getDataPath()
-        client.setTimeStep(TIME_STEP_S)
-        client.setGravity(0.0, 0.0, -GRAVITY_M_S2)
+        # pybullet's default solver; sorted contact pairs so that once the car touches the ball an
+        # episode still depends on its seed only, not on the episodes this env played before.
+        configure_physics(client, TIME_STEP_S, PYBULLET_DEFAULT_SOLVER_ITERATIONS, -GRAVITY_M_S2)
         client.loadSDF(os.path.join(data_path, "stadium.sdf"))
         # Dropped where the car cannot reach during settling; each reset moves it.
         self._ball_id = client.loadURDF(

@@ -190,10 +190,21 @@ def test_racecar_observation_is_the_ball_5_to_7_m_away_in_the_car_frame(racecar)
     assert np.ptp(bearings) > 2.0  # the ball is placed all around the car
 
 
-def test_racecar_driving_to_the_ball_beats_random_driving(racecar):
-    def steer_to_ball(observation):
-        return np.array([1.0, np.clip(math.atan2(observation[1], observation[0]), -1.0, 1.0)])
+def steer_to_ball(observation):
+    return np.array([1.0, np.clip(math.atan2(observation[1], observation[0]), -1.0, 1.0)])
 
+
+def test_racecar_episodes_that_hit_the_ball_do_not_depend_on_earlier_episodes(racecar):
+    # Contacts between car and ball made pybullet's results depend on the env's history
+    # until contact pairs were sorted; a trainer hands episodes to whichever env is free.
+    first = [run_episode(racecar, seed, steer_to_ball)[0] for seed in range(3)]
+    for seed in range(100, 106):
+        run_episode(racecar, seed, steer_to_ball)
+    again = [run_episode(racecar, seed, steer_to_ball)[0] for seed in range(3)]
+    assert first == again
+
+
+def test_racecar_driving_to_the_ball_beats_random_driving(racecar):
     driven = run_episode(racecar, 4, steer_to_ball)[0]
     random_total = run_episode(racecar, 4, random_policy(4, 2))[0]
     assert driven > random_total + 20.0
