@@ -550,8 +550,9 @@ def run_master(channel, settings, game):
         # The state between generations, before this generation's ask: the checkpoint of the
         # last generation and the answer to a worker whose replica disagrees.
         generation_state = pickle.dumps(evolution, protocol=pickle.HIGHEST_PROTOCOL)
+        ask_started_at = time.monotonic()
         evolution.candidates()
-        ask_s = time.monotonic() - generation_started_at
+        ask_s = time.monotonic() - ask_started_at
         dispatcher.start(plan_jobs(settings, evolution), generation_state)
         if pending_summary is not None:  # recorded while the workers roll out
             finish_generation(settings, record, evolution, generation_state, pending_summary, started_at,
