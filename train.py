@@ -531,6 +531,9 @@ def run_master(channel, settings, game):
         print("resuming %s after generation %d" % (settings.run_name, evolution.generation - 1), flush=True)
     else:
         evolution = new_evolution(settings, game)
+        for path in record.paths.values():  # --fresh: no file of the old run may pass for the new one's
+            if os.path.exists(path):
+                os.unlink(path)
 
     worker_ranks = range(1, channel.size)
     for rank in worker_ranks:

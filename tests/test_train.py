@@ -93,6 +93,17 @@ def test_resumed_history_equals_the_uninterrupted_one(tmp_path):
     assert load(tmp_path / "straight", name, ".json")["params"] == load(tmp_path / "resumed", name, ".json")["params"]
 
 
+def test_fresh_leaves_no_file_of_the_old_run(tmp_path):
+    common = [GAME, "-n", "2", "-t", "4"] + QUICK
+    run_train(common + ["--generations", "4"], tmp_path)  # evaluations at generations 1 and 3
+    name = "%s.cma.1.8" % GAME
+    assert os.path.exists(os.path.join(tmp_path, name + ".best.json"))
+    run_train(common + ["--generations", "1", "--fresh"], tmp_path)  # stops before any evaluation
+    assert not os.path.exists(os.path.join(tmp_path, name + ".best.json"))
+    assert len(load(tmp_path, name, ".hist.json")["rows"]) == 1
+    assert load(tmp_path, name, ".log.json")["rows"] == []
+
+
 @pytest.mark.parametrize("optimizer", ["cma", "pepg", "ses", "openes", "ga"])
 def test_retrain_returns_to_the_best_evaluated_mean(optimizer):
     import numpy as np
