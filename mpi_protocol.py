@@ -101,13 +101,11 @@ class Channel:
         self.size = comm.Get_size()
         self._status = MPI.Status()
         self._unfinished_sends = []
-        self.bytes_sent = 0
         self.bytes_received = 0
 
     def send(self, message, destination):
-        # Pickled here once so the bytes on the wire can be counted.
+        # Sent as pickled bytes so the receiver can count what reached it (bench/traffic.py).
         payload = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
-        self.bytes_sent += len(payload)
         self._unfinished_sends.append(self.comm.isend(payload, dest=destination))
         self._unfinished_sends = [request for request in self._unfinished_sends if not request.Test()]
 
