@@ -159,7 +159,7 @@ def test_a_failing_environment_ends_the_job_quickly_with_its_seed(tmp_path):
     assert "BrokenAfterSteps" in completed.stderr
 
 
-LONG_RUN = 40  # generations: more than pass before a background run is interrupted
+LONG_RUN = 150  # generations: many more than pass before a background run is interrupted
 
 
 @pytest.fixture(scope="module")
@@ -218,7 +218,7 @@ def test_candidates_with_non_finite_rewards_rank_last_and_the_run_goes_on(tmp_pa
 def test_a_killed_worker_ends_the_job_and_leaves_valid_files(tmp_path, uninterrupted_history):
     process = start_training_and_wait_for_a_generation(tmp_path)
     name = "%s.cma.1.8" % GAME
-    time.sleep(1.0)
+    time.sleep(0.3)  # into the run, well short of LONG_RUN generations
     worker = rank_process(process.pid, rank=1)
     os.kill(worker, signal.SIGKILL)
     started = time.monotonic()
