@@ -93,6 +93,8 @@ class Settings:
         "help": "stop when an evaluation of the mean reaches this score"})
     time_limit: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "stop after this many seconds of this invocation"})
+    job_timeout: float = dataclasses.field(default=600.0, metadata={
+        "help": "end the run if a worker holding jobs returns nothing for this many seconds (0: wait forever)"})
     resume: bool = dataclasses.field(default=False, metadata={
         "help": "continue the run saved in log_dir from its last completed generation"})
     fresh: bool = dataclasses.field(default=False, metadata={
@@ -108,7 +110,8 @@ class Settings:
         return run_files.run_name(self.game, self.optimizer, self.num_episode, self.popsize)
 
 
-STOP_SETTINGS = ("generations", "target", "time_limit", "log_dir")  # a resume takes these from its command
+# What a resume takes from its own command line; everything else comes from the checkpoint.
+INVOCATION_SETTINGS = ("generations", "target", "time_limit", "job_timeout", "log_dir")
 
 
 def switch(text):
@@ -166,6 +169,9 @@ def check_settings(settings):
         raise UsageError("--generations must be at least 1, got %d" % settings.generations)
     if settings.time_limit is not None and not settings.time_limit > 0:
         raise UsageError("--time_limit must be a positive number of seconds, got %s" % settings.time_limit)
+    if not (0 <= settings.job_timeout < math.inf):
+        raise UsageError("--job_timeout must be zero (no limit) or a positive number of seconds, got %s"
+                         % settings.job_timeout)
     if settings.target is not None and not math.isfinite(settings.target):
         raise UsageError("--target must be a finite score")
     if settings.cma_diagonal and settings.optimizer != "cma":
@@ -201,6 +207,22 @@ def check_settings(settings):
     return game
 
 
+def settings_from_checkpoint(saved, **overrides):
+    """The Settings a checkpoint was written with (a dict), fields added since then at their defaults."""
+    known = {field.name for field in dataclasses.fields(Settings)}
+    return Settings(**dict({name: value for name, value in saved.items() if name in known}, **overrides))
+
+
+def ignored_on_resume(command_settings, saved_settings):
+    """A note for each setting the resume command changed that the checkpoint's value overrides."""
+    notes = []
+    for field in dataclasses.fields(Settings):
+        given, kept = getattr(command_settings, field.name), getattr(saved_settings, field.name)
+        if field.name not in INVOCATION_SETTINGS and given != field.default and given != kept:
+            notes.append("note: --%s %s is ignored: a resumed run keeps its checkpoint's %s" % (field.name, given, kept))
+    return notes
+
+
 def check_resumable(checkpoint, game):
     """Refuse, in one line, a checkpoint that is missing, unreadable or for another network."""
     if not os.path.exists(checkpoint):
@@ -208,6 +230,7 @@ def check_resumable(checkpoint, game):
     try:
         saved = run_files.read_checkpoint(checkpoint)
         saved_params = len(pickle.loads(saved["evolution"]).optimizer.current_param())
+        settings_from_checkpoint(saved["settings"])
     except run_files.CheckpointError as error:
         raise UsageError(str(error)) from None
     except (KeyError, AttributeError, TypeError, pickle.UnpicklingError):
@@ -247,6 +270,10 @@ class Evolution:
         state = dict(self.__dict__)
         state["_solutions"] = state["_state_digest"] = None  # a checkpoint is taken between generations
         return state
+
+    def __setstate__(self, state):
+        self.__init__(state["optimizer"])  # attributes added since the checkpoint start at their defaults
+        self.__dict__.update(state)
 
     def candidates(self):
         """This generation's population, asked of the optimizer once."""
@@ -317,17 +344,29 @@ def plan_jobs(settings, evolution):
     return jobs
 
 
-class JobDispatcher:
-    """Hands jobs to whichever worker is free, so one slow episode does not stall a generation."""
+class WorkerSilentError(RuntimeError):
+    """A worker returned nothing for longer than --job_timeout; the message names its rank and job."""
 
-    def __init__(self, channel, worker_ranks):
+
+class JobDispatcher:
+    """Hands jobs to whichever worker is free, so one slow episode does not stall a generation.
+
+    A worker that holds jobs and has said nothing for `job_timeout` seconds (None: wait forever)
+    is taken for hung, in C code where no exception reaches us, and ends the run.
+    """
+
+    def __init__(self, channel, worker_ranks, game_name, job_timeout=None):
         self.channel = channel
+        self.game_name = game_name
         self.worker_ranks = list(worker_ranks)
+        self.job_timeout = job_timeout
         self.waiting = collections.deque()
         self.results = []
         self.expected = 0
         self.generation_state = None
         self.resyncs = 0
+        self.held = {rank: collections.deque() for rank in self.worker_ranks}  # jobs given, not yet answered
+        self.last_heard = {}  # rank: when it last answered, or was given work while it held none
 
     def start(self, jobs, generation_state):
         """Hand out `jobs`; `generation_state` (pickled Evolution, before its ask) answers resync requests."""
@@ -341,7 +380,11 @@ class JobDispatcher:
 
     def _give(self, rank):
         if self.waiting:
-            self.channel.send(self.waiting.popleft(), rank)
+            job = self.waiting.popleft()
+            if not self.held[rank]:
+                self.last_heard[rank] = time.monotonic()
+            self.held[rank].append(job)
+            self.channel.send(job, rank)
 
     def finish(self, interrupted):
         """Every job's Result, or None if `interrupted()` turned true first."""
@@ -351,18 +394,32 @@ class JobDispatcher:
                 return None
             arrived = self.channel.poll()
             if arrived is None:
+                self._check_silence()
                 mpi_protocol.idle_sleep(idle_polls)
                 idle_polls += 1
                 continue
             idle_polls = 0
             rank, message = arrived
+            self.last_heard[rank] = time.monotonic()
             if isinstance(message, mpi_protocol.ResyncRequest):
                 self.channel.send(mpi_protocol.Resync(message.generation, self.generation_state), rank)
                 self.resyncs += 1
                 continue
+            self.held[rank].popleft()  # a worker answers its jobs in the order given
             self.results.append(message)
             self._give(rank)
         return self.results
+
+    def _check_silence(self):
+        if self.job_timeout is None:
+            return
+        now = time.monotonic()
+        for rank, held in self.held.items():
+            if held and now - self.last_heard[rank] > self.job_timeout:
+                raise WorkerSilentError(
+                    "rank %d has returned nothing for %.0f s in %s: its environment may hang (raise "
+                    "--job_timeout if its episodes take that long)"
+                    % (rank, now - self.last_heard[rank], describe_job(self.game_name, held[0])))
 
 
 @dataclasses.dataclass
@@ -459,7 +516,7 @@ class RunRecord:
     def save(self, evolution, evolution_pickle, elapsed_s):
         """Checkpoint first: it alone restores a run, and every JSON can be rebuilt from it."""
         run_files.write_checkpoint(self.paths["checkpoint"], {
-            "settings": self.settings, "evolution": evolution_pickle, "history_rows": self.history_rows,
+            "settings": dataclasses.asdict(self.settings), "evolution": evolution_pickle, "history_rows": self.history_rows,
             "evaluation_rows": self.evaluation_rows, "elapsed_s": elapsed_s})
         meta = self.describe(evolution)
         run_files.write_json(self.paths["current"], {
@@ -521,8 +578,10 @@ def run_master(channel, settings, game):
     record = RunRecord(settings, game)
     if settings.resume:
         saved = run_files.read_checkpoint(record.paths["checkpoint"])
-        stop_settings = {name: getattr(settings, name) for name in STOP_SETTINGS}
-        settings = dataclasses.replace(saved["settings"], resume=True, **stop_settings)
+        invocation = {name: getattr(settings, name) for name in INVOCATION_SETTINGS}
+        command_settings, settings = settings, settings_from_checkpoint(saved["settings"], resume=True, **invocation)
+        for note in ignored_on_resume(command_settings, settings):
+            print(note, flush=True)
         record.settings = settings
         evolution = pickle.loads(saved["evolution"])
         record.history_rows = saved["history_rows"]
@@ -542,7 +601,7 @@ def run_master(channel, settings, game):
           % (settings.run_name, settings.optimizer, game.param_count, settings.popsize,
              len(worker_ranks), settings.num_episode, settings.log_dir), flush=True)
 
-    dispatcher = JobDispatcher(channel, worker_ranks)
+    dispatcher = JobDispatcher(channel, worker_ranks, settings.game, settings.job_timeout or None)
     started_at = time.monotonic()
     recent_durations_s = collections.deque(maxlen=10)
     pending_summary = None
@@ -700,17 +759,24 @@ def run_job(rank, settings, evolution, policy, env, job, setup_s):
         # A candidate that drives the physics to NaN is a bad candidate, not a broken run: it ranks last.
         rewards, steps = [math.nan] * job.num_episode, [0]
     except Exception as error:
-        seeds = ", ".join(str(model.episode_seed(job.seed, episode)) for episode in range(job.num_episode))
-        raise RolloutError("rank %d failed in %s, generation %d, %s %d, episode seed%s %s: %s: %s"
-                           % (rank, settings.game, job.generation,
-                              "evaluation episode" if job.evaluation else "candidate", job.index,
-                              "s" if job.num_episode > 1 else "", seeds, type(error).__name__, error)) from error
+        raise RolloutError("rank %d failed in %s: %s: %s"
+                           % (rank, describe_job(settings.game, job), type(error).__name__, error)) from error
     return mpi_protocol.Result(job.generation, job.index, job.evaluation, np.asarray(rewards, dtype=np.float64),
                                int(np.sum(steps)), time.perf_counter() - started_at, setup_s)
 
 
 class RolloutError(RuntimeError):
     """An environment or policy failed on a worker; the message names rank, game and seed."""
+
+
+def describe_job(game_name, job):
+    """`bullet_ant, generation 4, candidate 7, episode seed 123`: what a failure message names."""
+    with config.silenced_stdout(descriptors=(2,)):  # pybullet's banner, should model load it first here
+        import model
+    seeds = ", ".join(str(model.episode_seed(job.seed, episode)) for episode in range(job.num_episode))
+    return "%s, generation %d, %s %d, episode seed%s %s" % (
+        game_name, job.generation, "evaluation episode" if job.evaluation else "candidate", job.index,
+        "s" if job.num_episode > 1 else "", seeds)
 
 
 # --------------------------------------------------------------------------- entry
@@ -755,11 +821,14 @@ def run_rank(argv):
         return run_master(channel, settings, game)
     except BaseException as error:
         # An uncaught exception on one rank would leave the others waiting forever: end the job.
-        if isinstance(error, RolloutError):
+        if isinstance(error, WorkerSilentError):  # the worker's own traceback is out of reach
             print("error: %s" % error, file=sys.stderr)
+        elif isinstance(error, RolloutError):
+            print("error: %s" % error, file=sys.stderr)
+            traceback.print_exc(file=sys.stderr)
         else:
             print("error: rank %d of %d crashed:" % (channel.rank, channel.size), file=sys.stderr)
-        traceback.print_exc(file=sys.stderr)
+            traceback.print_exc(file=sys.stderr)
         sys.stderr.flush()
         comm.Abort(1)
         return 1

@@ -1,13 +1,17 @@
-"""A gymnasium env that raises after a few steps, to test how the trainer reports a failing environment.
+"""Gymnasium envs that fail in the ways a trainer must survive: raising, hanging, NaN rewards.
 
-`python train.py tests.broken_env:BrokenAfterSteps-v0` imports this module, which registers the id.
+`python train.py tests.broken_env:BrokenAfterSteps-v0` imports this module, which registers the ids.
 """
+
+import time
 
 import gymnasium
 import numpy as np
 
 
-class BrokenAfterSteps(gymnasium.Env):
+class StepCountingEnv(gymnasium.Env):
+    """Two zero observations, one action, and a count of the steps since reset."""
+
     observation_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
     action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
 
@@ -16,6 +20,8 @@ class BrokenAfterSteps(gymnasium.Env):
         self.steps = 0
         return np.zeros(2, np.float32), {}
 
+
+class BrokenAfterSteps(StepCountingEnv):
     def step(self, action):
         self.steps += 1
         if self.steps > 3:
@@ -23,20 +29,23 @@ class BrokenAfterSteps(gymnasium.Env):
         return np.zeros(2, np.float32), 0.0, False, False, {}
 
 
-gymnasium.register(id="BrokenAfterSteps-v0", entry_point=BrokenAfterSteps, max_episode_steps=100)
+class HangsInStep(StepCountingEnv):
+    """Never returns from its fourth step, like a simulator stuck in C code."""
+
+    def step(self, action):
+        self.steps += 1
+        while self.steps > 3:
+            time.sleep(1.0)
+        return np.zeros(2, np.float32), 0.0, False, False, {}
 
 
-class NaNRewardSometimes(gymnasium.Env):
+class NaNRewardSometimes(StepCountingEnv):
     """Returns a NaN reward in about half of its episodes (decided by the episode's seed)."""
 
-    observation_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
-    action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
-
     def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.steps = 0
+        observation, info = super().reset(seed=seed, options=options)
         self.poisoned = self.np_random.random() < 0.5
-        return np.zeros(2, np.float32), {}
+        return observation, info
 
     def step(self, action):
         self.steps += 1
@@ -44,4 +53,6 @@ class NaNRewardSometimes(gymnasium.Env):
         return np.zeros(2, np.float32), reward, self.steps >= 5, False, {}
 
 
+gymnasium.register(id="BrokenAfterSteps-v0", entry_point=BrokenAfterSteps, max_episode_steps=100)
+gymnasium.register(id="HangsInStep-v0", entry_point=HangsInStep, max_episode_steps=100)
 gymnasium.register(id="NaNRewardSometimes-v0", entry_point=NaNRewardSometimes)

@@ -85,7 +85,8 @@ def test_resumed_history_equals_the_uninterrupted_one(tmp_path):
     run_train(common + ["--generations", "2"], tmp_path / "resumed")
     refused = run_train(common + ["--generations", "5"], tmp_path / "resumed", expect_status=2)
     assert "--resume" in refused.stderr and "Traceback" not in refused.stderr
-    run_train(common + ["--generations", "5", "--resume"], tmp_path / "resumed")
+    resumed_run = run_train(common + ["--generations", "5", "--resume", "--sigma_init", "0.9"], tmp_path / "resumed")
+    assert "note: --sigma_init 0.9 is ignored: a resumed run keeps its checkpoint's 0.5" in resumed_run.stdout
     name = "%s.cma.1.8" % GAME
     straight = load(tmp_path / "straight", name, ".hist.json")
     resumed = load(tmp_path / "resumed", name, ".hist.json")
@@ -102,6 +103,17 @@ def test_fresh_leaves_no_file_of_the_old_run(tmp_path):
     assert not os.path.exists(os.path.join(tmp_path, name + ".best.json"))
     assert len(load(tmp_path, name, ".hist.json")["rows"]) == 1
     assert load(tmp_path, name, ".log.json")["rows"] == []
+
+
+def test_a_checkpoint_from_before_a_setting_existed_resumes_with_its_default():
+    import train
+
+    saved = dict(vars(train.parse_settings([GAME, "-n", "3", "--retrain"])))
+    del saved["job_timeout"]  # as written by a version without the flag
+    saved["setting_since_removed"] = 1
+    settings = train.settings_from_checkpoint(saved, generations=9)
+    assert (settings.num_worker, settings.retrain, settings.generations) == (3, True, 9)
+    assert settings.job_timeout == train.Settings(GAME).job_timeout
 
 
 @pytest.mark.parametrize("optimizer", ["cma", "pepg", "ses", "openes", "ga"])
@@ -131,6 +143,7 @@ def test_retrain_returns_to_the_best_evaluated_mean(optimizer):
     ([GAME, "-o", "cma", "--antithetic"], "--antithetic"),
     ([GAME, "-s", "-4"], "--seed_start"),
     ([GAME, "--generations", "0"], "--generations"),
+    ([GAME, "--job_timeout", "-1"], "--job_timeout"),
     ([GAME, "-n", "lots"], "invalid int value"),
     ([GAME, "-o", "ga", "-n", "2", "-t", "4"], "keeps no member"),
 ])
@@ -157,6 +170,17 @@ def test_a_failing_environment_ends_the_job_quickly_with_its_seed(tmp_path):
     assert completed.returncode != 0
     assert "episode seed" in completed.stderr and "rank" in completed.stderr
     assert "BrokenAfterSteps" in completed.stderr
+
+
+def test_a_hung_environment_ends_the_job_after_the_job_timeout(tmp_path):
+    started = time.monotonic()
+    completed = run_train(["tests.broken_env:HangsInStep-v0", "-n", "2", "-t", "2", "--generations", "50",
+                           "--job_timeout", "3"], tmp_path, expect_status=None, timeout=60)
+    assert time.monotonic() - started < 30
+    assert completed.returncode != 0
+    assert "has returned nothing for 3 s" in completed.stderr and "--job_timeout" in completed.stderr
+    assert "HangsInStep" in completed.stderr and "episode seed" in completed.stderr
+    assert "Traceback" not in completed.stderr
 
 
 LONG_RUN = 150  # generations: many more than pass before a background run is interrupted
