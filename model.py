@@ -415,6 +415,9 @@ def _validate(args) -> None:
             raise UsageError(f"--record {args.record}: give a file ending in .mp4 or .gif")
         if args.render:
             raise UsageError("--render and --record cannot be combined: pick one")
+    if args.render and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise UsageError("--render opens a window and needs a display (DISPLAY is not set): "
+                         "use --record out.gif to watch the policy headless")
 
 
 def _wall_clock_pacer(fps: float) -> Callable[[], None]:

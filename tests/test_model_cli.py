@@ -72,6 +72,12 @@ def test_bad_episode_count_and_record_extension(swingup_file, tmp_path):
                        ".mp4", ".gif")
 
 
+def test_render_without_a_display_points_to_record(swingup_file, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert_usage_error(run_cli("cartpole_swingup", swingup_file, "--render"), "needs a display", "--record")
+
+
 def test_estool_shaped_file_replays_and_matches_simulate(swingup_file):
     result = run_cli("cartpole_swingup", swingup_file, "--seed", "4")
     assert result.returncode == 0, result.stderr
