@@ -260,6 +260,36 @@ def test_a_killed_worker_ends_the_job_and_leaves_valid_files(tmp_path, uninterru
     assert comparable(load(tmp_path, name, ".hist.json")) == uninterrupted_history
 
 
+def still_running(pids):
+    """Those of `pids` that exist and are not zombies."""
+    running = []
+    for pid in pids:
+        try:
+            with open("/proc/%d/stat" % pid) as stream:
+                state = stream.read().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            running.append(pid)
+    return running
+
+
+def test_a_killed_launcher_takes_every_rank_with_it_and_saves(tmp_path, uninterrupted_history):
+    process = start_training_and_wait_for_a_generation(tmp_path)
+    ranks = [rank_process(process.pid, rank) for rank in (0, 1, 2)]
+    process.kill()  # SIGKILL: the launcher gets no chance to clean up; mpiexec and the ranks must not outlive it
+    process.wait(timeout=30)
+    deadline = time.monotonic() + 30
+    while still_running(ranks) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not still_running(ranks)
+    name = "%s.cma.1.8" % GAME
+    assert 1 <= len(load(tmp_path, name, ".hist.json")["rows"]) < LONG_RUN
+    resumed = run_train([GAME, "-n", "2", "-t", "4", "--resume", "--generations", str(LONG_RUN)] + QUICK, tmp_path)
+    assert "resuming" in resumed.stdout
+    assert comparable(load(tmp_path, name, ".hist.json")) == uninterrupted_history
+
+
 def test_sigint_saves_and_stops_cleanly(tmp_path, uninterrupted_history):
     process = start_training_and_wait_for_a_generation(tmp_path)
     name = "%s.cma.1.8" % GAME
