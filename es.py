@@ -59,10 +59,17 @@ STATE_FORMAT_VERSION = 1
 # ---------------------------------------------------------------- shared pieces
 
 def centered_ranks(fitness):
-    """Ranks mapped linearly onto [-0.5, 0.5] (worst -> -0.5, best -> 0.5); ties by position."""
+    """Ranks mapped linearly onto [-0.5, 0.5] (worst -> -0.5, best -> 0.5).
+
+    Equal values share their average rank, so ties (the stand-ins for NaN rows among them)
+    carry no invented order.
+    """
     fitness = np.asarray(fitness, dtype=np.float64)
+    order = np.argsort(fitness, kind="stable")
+    group_starts = np.flatnonzero(np.r_[True, np.diff(fitness[order]) != 0])
+    group_ends = np.r_[group_starts[1:], fitness.size]
     ranks = np.empty(fitness.size, dtype=np.float64)
-    ranks[np.argsort(fitness, kind="stable")] = np.arange(fitness.size, dtype=np.float64)
+    ranks[order] = np.repeat((group_starts + group_ends - 1) / 2.0, group_ends - group_starts)
     return ranks / (fitness.size - 1) - 0.5
 
 
@@ -84,10 +91,14 @@ def sanitize_fitness(fitness, popsize):
     if finite.all():
         return values, finite
     bad_rows = np.flatnonzero(~finite)
-    warnings.warn(
-        f"{bad_rows.size} of {popsize} fitness values are NaN or infinite "
-        f"(rows {bad_rows[:8].tolist()}{'...' if bad_rows.size > 8 else ''}); "
-        "they are ranked as the worst", RuntimeWarning, stacklevel=3)
+    if finite.any():
+        warnings.warn(
+            f"{bad_rows.size} of {popsize} fitness values are NaN or infinite "
+            f"(rows {bad_rows[:8].tolist()}{'...' if bad_rows.size > 8 else ''}); "
+            "they are ranked as the worst", RuntimeWarning, stacklevel=3)
+    else:
+        warnings.warn(f"all {popsize} fitness values are NaN or infinite: the distribution is "
+                      "left as it was", RuntimeWarning, stacklevel=3)
     if finite.any():
         lowest, highest = values[finite].min(), values[finite].max()
         gap = highest - lowest if highest > lowest else max(abs(lowest), 1.0)
@@ -237,7 +248,8 @@ class EvolutionStrategy:
             raise RuntimeError("tell() needs a population: call ask() first")
         fitness, finite = sanitize_fitness(fitness, self.popsize)
         self._record_best(fitness, finite)
-        self._update(fitness)
+        if finite.any():  # else nothing to learn from (sanitize_fitness warned)
+            self._update(fitness, finite)
         self.generation += 1
         self._solutions = None
         self._noise = None
@@ -322,7 +334,9 @@ class EvolutionStrategy:
     def _rebuild(self, index):
         raise NotImplementedError
 
-    def _update(self, fitness):
+    def _update(self, fitness, finite):
+        """Move the distribution. ``fitness`` is finite throughout: rows outside the ``finite``
+        mask hold a stand-in below every finite value."""
         raise NotImplementedError
 
     def _set_center(self, params):
@@ -384,7 +398,7 @@ class CMAES(EvolutionStrategy):
     def _rebuild(self, index):
         return self._solutions[index].copy()
 
-    def _update(self, fitness):
+    def _update(self, fitness, finite):
         adjusted = self._penalised(fitness)
         self._es.tell(list(self._solutions), (-adjusted).tolist())  # pycma minimises
 
@@ -472,7 +486,7 @@ class OpenES(MeanCentredStrategy):
             noise = -noise
         return self.mu + self.sigma * noise
 
-    def _update(self, fitness):
+    def _update(self, fitness, finite):
         shaped = self._shaped(fitness)
         spread = shaped.std()
         if spread > 0:  # all-equal fitness carries no direction
@@ -544,7 +558,7 @@ class PEPG(MeanCentredStrategy):
         epsilon = noise * self.sigma
         return self.mu + epsilon if pair_row < self.batch_size else self.mu - epsilon
 
-    def _update(self, fitness):
+    def _update(self, fitness, finite):
         shaped = self._shaped(fitness)
         if self.average_baseline:
             baseline, pair_fitness = shaped.mean(), shaped
@@ -623,8 +637,9 @@ class SimpleGA(EvolutionStrategy):
     def _rebuild(self, index):
         return self._child(*self._row_randomness(self.generation_seed, index))
 
-    def _update(self, fitness):
-        adjusted = self._penalised(fitness)
+    def _update(self, fitness, finite):
+        # Below every real fitness, even across generations: a failed row never displaces an elite.
+        adjusted = np.where(finite, self._penalised(fitness), -np.finfo(np.float64).max)
         if self.forget_best or self.elite_fitness is None:
             pool_fitness, pool_params = adjusted, self._solutions
         else:

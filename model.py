@@ -28,6 +28,7 @@ import numpy as np
 
 import cli
 import config
+import run_files
 from config import Game, UnknownGameError, get_game, silenced_stdout
 
 # Log-std is scaled by this before exp(), as in estool.
@@ -344,7 +345,10 @@ def load_params(path: str, game: Game) -> tuple[np.ndarray, dict]:
         isinstance(value, (int, float)) and not isinstance(value, bool) for value in raw
     ):
         raise ParamFileError(f"{path}: the parameters are not a flat list of numbers; {shape_hint}")
-    params = np.array(raw, dtype=np.float64)
+    try:
+        params = np.array(raw, dtype=np.float64)
+    except OverflowError:
+        raise ParamFileError(f"{path} holds an integer too large for a float parameter") from None
     if params.size != game.param_count:
         raise ParamFileError(
             f"{path} has {params.size} parameters but {game.name}'s network needs "
@@ -355,32 +359,77 @@ def load_params(path: str, game: Game) -> tuple[np.ndarray, dict]:
     return params, info
 
 
+def trained_game_name(info: dict):
+    """The game a train.py file says it was trained on (meta.game.name), or None."""
+    meta = info.get("meta")
+    game = meta.get("game") if isinstance(meta, dict) else None
+    name = game.get("name") if isinstance(game, dict) else None
+    return name if isinstance(name, str) else None
+
+
 class FrameWriter:
-    """Writes rgb frames to a .gif (pillow) or .mp4 (ffmpeg) file, one frame at a time."""
+    """Writes rgb frames to a .gif (Pillow) or .mp4 (ffmpeg through imageio) file.
+
+    Frames go to a temporary file beside the target, renamed into place by close(): a failed
+    or interrupted recording leaves no half-written video. GIF frames are kept palettised
+    (one byte a pixel) until close() and thinned to at most GIF_MAX_FPS, since GIF delays
+    are whole centiseconds and viewers slow down anything faster than 2 cs a frame.
+    """
+
+    GIF_MAX_FPS = 50
 
     def __init__(self, path: str, fps: float):
-        import imageio.v2
-        import imageio.v3
-
         self.path = path
         self.frame_count = 0
-        if path.lower().endswith(".gif"):
-            self._file = imageio.v3.imopen(path, "w", plugin="pillow")
-            # GIF delays are in whole centiseconds; loop=0 repeats forever.
-            self._write = lambda frame: self._file.write(frame, duration=1000.0 / fps, loop=0)
+        self._offered = 0
+        handle, self._temporary = run_files.temporary_beside(path)
+        os.close(handle)
+        self._is_gif = path.lower().endswith(".gif")
+        if self._is_gif:
+            self._keep_every = max(1, math.ceil(fps / self.GIF_MAX_FPS - 1e-9))
+            self._frame_ms = 1000.0 * self._keep_every / fps
+            self._gif_frames = []
         else:
+            import imageio.v2
+
             # H.264 needs even sizes only; the default 16-pixel blocks would resize most frames.
-            self._file = imageio.v2.get_writer(path, format="FFMPEG", fps=fps, macro_block_size=2)
-            self._write = self._file.append_data
+            self._video = imageio.v2.get_writer(self._temporary, format="FFMPEG", fps=fps, macro_block_size=2)
 
     def append(self, frame) -> None:
         if frame is None:
             raise RuntimeError("env.render() returned no frame in rgb_array mode")
-        self._write(np.asarray(frame, dtype=np.uint8))
+        frame = np.asarray(frame, dtype=np.uint8)
+        self._offered += 1
+        if not self._is_gif:
+            self._video.append_data(frame)
+        elif (self._offered - 1) % self._keep_every == 0:
+            from PIL import Image
+
+            self._gif_frames.append(Image.fromarray(frame).convert("P", palette=Image.Palette.ADAPTIVE))
+        else:
+            return
         self.frame_count += 1
 
     def close(self) -> None:
-        self._file.close()
+        """Finish the file and move it into place."""
+        try:
+            if self._is_gif:
+                if not self._gif_frames:
+                    raise RuntimeError("no frame was rendered, so there is no video to write")
+                first, *rest = self._gif_frames
+                first.save(self._temporary, format="GIF", save_all=True, append_images=rest,
+                           duration=self._frame_ms, loop=0)
+            else:
+                self._video.close()
+            os.replace(self._temporary, self.path)
+        finally:
+            self.discard()
+
+    def discard(self) -> None:
+        """Drop the temporary file (after a failure; after close() it is already gone)."""
+        self._gif_frames = []
+        if os.path.exists(self._temporary):
+            os.unlink(self._temporary)
 
 
 def _parse_args(argv):
@@ -446,7 +495,7 @@ def main(argv=None) -> int:
     except (UsageError, UnknownGameError, ParamFileError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    written_for = (info.get("meta") or {}).get("game", {}).get("name")
+    written_for = trained_game_name(info)
     if written_for not in (None, game.name):
         print(f"note: {args.file} was trained on {written_for!r}, replayed here on {game.name!r}", file=sys.stderr)
 
@@ -459,11 +508,13 @@ def main(argv=None) -> int:
     frame_callback = None
     if args.record:
         try:
-            os.makedirs(os.path.dirname(os.path.abspath(args.record)), exist_ok=True)
             writer = FrameWriter(args.record, fps)
         except OSError as error:
-            print(f"error: cannot write {args.record} ({error.strerror or error}): pick another path",
-                  file=sys.stderr)
+            # makedirs says "File exists" when a part of the path is a file
+            reason = "a part of the path is a file" if isinstance(error, FileExistsError) else error.strerror or error
+            print(f"error: cannot write {args.record} ({reason}): pick another path", file=sys.stderr)
+            with silenced_stdout():
+                env.close()
             return 2
         frame_callback = lambda: writer.append(env.render())  # noqa: E731
     elif args.render:
@@ -474,9 +525,17 @@ def main(argv=None) -> int:
         rewards, steps = simulate(model, env, num_episode=args.episodes, seed=args.seed,
                                   train_mode=args.stochastic, max_len=args.max_steps,
                                   frame_callback=frame_callback)
-    finally:
         if writer is not None:
             writer.close()
+    except OSError as error:
+        if writer is None:
+            raise
+        print(f"error: writing {args.record} failed ({error.strerror or error}); no video was written",
+              file=sys.stderr)
+        return 1
+    finally:
+        if writer is not None:
+            writer.discard()
         with silenced_stdout():
             env.close()
     for episode, (reward, step_count) in enumerate(zip(rewards, steps)):

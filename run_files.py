@@ -37,13 +37,22 @@ def run_paths(log_dir, name):
     return {role: os.path.join(log_dir, name + suffix) for role, suffix in SUFFIXES.items()}
 
 
-def write_atomically(path, data):
-    """Write bytes to `path` via a synced temporary file and a rename: readers see old or new, never half."""
-    directory = os.path.dirname(path) or "."
+def temporary_beside(path):
+    """(open descriptor, name) of a new empty file in `path`'s directory, to be renamed onto `path`.
+
+    Its mode follows the umask like any new file (mkstemp's 0600 would hide logs from other users).
+    """
+    directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     handle, temporary = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    os.chmod(temporary, 0o666 & ~_current_umask())
+    return handle, temporary
+
+
+def write_atomically(path, data):
+    """Write bytes to `path` via a synced temporary file and a rename: readers see old or new, never half."""
+    handle, temporary = temporary_beside(path)
     try:
-        os.chmod(temporary, 0o666 & ~_current_umask())  # mkstemp's 0600 would hide logs from other users
         with os.fdopen(handle, "wb") as stream:
             stream.write(data)
             stream.flush()

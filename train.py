@@ -31,6 +31,7 @@ import sys
 import time
 import traceback
 import typing
+import warnings
 from typing import Optional
 
 import numpy as np
@@ -294,7 +295,9 @@ class Evolution:
         """Apply the generation's results; the same inputs give the same state on every rank."""
         self.candidates()
         evaluated_mean = np.array(self.optimizer.current_param(), dtype=np.float64)
-        self.optimizer.tell(np.asarray(fitness, dtype=np.float64))
+        with warnings.catch_warnings():  # the master reports bad rewards once (summarise), not every rank
+            warnings.filterwarnings("ignore", message=".*fitness values are NaN or infinite", category=RuntimeWarning)
+            self.optimizer.tell(np.asarray(fitness, dtype=np.float64))
         if eval_score is not None:
             if self.best_eval_score is None or eval_score > self.best_eval_score:
                 self.best_eval_score = eval_score
@@ -449,7 +452,10 @@ def summarise(settings, results):
         rewards = result.episode_rewards
         fitness[result.index] = np.min(rewards) if settings.batch_mode == "min" else np.mean(rewards)
         train_steps[result.index] = result.steps
-    if not np.isfinite(fitness).all():
+    if not np.isfinite(fitness).any():
+        print("warning: every candidate of this generation gave non-finite rewards; the distribution is left as "
+              "it was", file=sys.stderr, flush=True)
+    elif not np.isfinite(fitness).all():
         print("warning: %d candidate(s) of this generation gave non-finite rewards; they rank last"
               % np.count_nonzero(~np.isfinite(fitness)), file=sys.stderr, flush=True)
     mean_episode_steps = train_steps.sum() / (settings.popsize * settings.num_episode)

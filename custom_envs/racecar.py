@@ -32,7 +32,7 @@ import numpy as np
 import pybullet_data
 from gymnasium import spaces
 
-from custom_envs.bullet_scene import BulletScene, check_render_mode, configure_physics
+from custom_envs.bullet_scene import check_render_mode, configure_physics, open_scene
 
 TIME_STEP_S = 0.01
 GRAVITY_M_S2 = 10.0
@@ -87,7 +87,7 @@ class RacecarEnv(gymnasium.Env):
         self.observation_space = spaces.Box(
             -OBSERVATION_LIMIT_M, OBSERVATION_LIMIT_M, shape=(2,), dtype=np.float32
         )
-        self._scene = BulletScene(gui=render_mode == "human")
+        self._scene = open_scene(render_mode)
         self._car_id = -1
         self._ball_id = -1
         self._ball_rest_height_m = 0.0

@@ -62,15 +62,13 @@ def racecar():
 # ---------------------------------------------------------------- API
 
 
-def test_check_env_passes_for_cartpole():
-    env = CartPoleSwingUpEnv(render_mode="rgb_array")
-    check_env(env)
-    env.close()
-
-
-def test_check_env_passes_for_racecar():
-    env = RacecarEnv(render_mode="rgb_array")
-    check_env(env)
+@pytest.mark.parametrize("env_id", ["CartPoleSwingUp-v0", "RacecarBulletEnv-v0"])
+def test_check_env_passes_with_every_render_mode(env_id):
+    # Made from the registry, the checker also builds the env in each declared render mode,
+    # 'human' included, which must fall back to headless where there is no display.
+    custom_envs.register_envs()
+    env = gymnasium.make(env_id, render_mode="rgb_array")
+    check_env(env.unwrapped)
     env.close()
 
 
@@ -241,9 +239,19 @@ HAS_DISPLAY = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"
 
 
 @pytest.mark.skipif(HAS_DISPLAY, reason="a display exists")
-def test_racecar_human_mode_without_display_says_why():
-    with pytest.raises(RuntimeError, match="display"):
-        RacecarEnv(render_mode="human")
+def test_racecar_human_mode_without_display_says_why_and_runs_headless(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(RuntimeError, match="needs a display"):
+        BulletScene(gui=True)
+    with pytest.warns(UserWarning, match="running headless"):
+        env = RacecarEnv(render_mode="human")
+    try:
+        env.reset(seed=1)
+        _, reward, _, _, _ = env.step(np.zeros(2, np.float32))
+        assert np.isfinite(reward)
+    finally:
+        env.close()
 
 
 def test_bullet_scene_builds_once_and_restores_the_saved_state():

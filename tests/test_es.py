@@ -163,9 +163,11 @@ def test_bad_fitness_ranks_worst_and_state_stays_finite(name):
         assert np.all(np.isfinite(solver.current_param()))
         assert np.isfinite(solver.rms_stdev())
     solver.ask()
-    with pytest.warns(RuntimeWarning):
+    mean_before, stdev_before = solver.current_param(), solver.rms_stdev()
+    with pytest.warns(RuntimeWarning, match="left as it was"):
         solver.tell(np.full(solver.popsize, np.nan))
-    assert np.all(np.isfinite(solver.current_param())) and np.isfinite(solver.rms_stdev())
+    # Nothing to learn from a generation without one finite fitness: the distribution stays put.
+    assert np.array_equal(solver.current_param(), mean_before) and solver.rms_stdev() == stdev_before
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         run_generations(solver, 2)
@@ -191,6 +193,24 @@ def test_ga_elites_exclude_bad_rows():
         solver.tell(fitness)
     assert np.array_equal(solver.elite_params, solutions[[6, 5, 4]])
     assert solver.result()[1] == 6.0
+
+
+def test_ga_bad_rows_never_displace_earlier_elites():
+    solver = es.SimpleGA(4, popsize=10, elite_ratio=0.3, seed=0, weight_decay=0.0)
+    solver.ask()
+    solver.tell(np.full(10, -100.0))
+    earlier_elites = solver.elite_params.copy()
+    solutions = solver.ask()
+    with pytest.warns(RuntimeWarning):
+        solver.tell(np.array([10.0, 11.0] + [np.nan] * 8))
+    assert solver.elite_fitness.tolist() == [11.0, 10.0, -100.0]
+    assert np.array_equal(solver.elite_params, np.vstack([solutions[[1, 0]], earlier_elites[:1]]))
+
+
+def test_centered_ranks_give_ties_their_average_rank():
+    assert es.centered_ranks([3.0, 1.0, 1.0]).tolist() == [0.5, -0.25, -0.25]
+    assert es.centered_ranks([2.0, 2.0, 2.0, 2.0]).tolist() == [0.0] * 4
+    assert es.centered_ranks([0.1, 0.3, 0.2]).tolist() == [-0.5, 0.5, 0.0]
 
 
 @pytest.mark.parametrize("name", sorted(FACTORIES))

@@ -7,6 +7,7 @@ import sys
 
 import imageio.v3
 import numpy as np
+import PIL.Image
 import pytest
 
 import config
@@ -72,6 +73,24 @@ def test_bad_episode_count_and_record_extension(swingup_file, tmp_path):
                        ".mp4", ".gif")
 
 
+def test_record_where_a_directory_is_a_file(swingup_file, tmp_path):
+    (tmp_path / "taken").write_text("a file, not a directory")
+    assert_usage_error(run_cli("cartpole_swingup", swingup_file, "--record", tmp_path / "taken" / "x.gif"),
+                       "a part of the path is a file")
+
+
+def test_odd_files_give_one_line_errors_or_replay(tmp_path):
+    values = random_params("cartpole_swingup")
+    huge = tmp_path / "huge.json"
+    huge.write_text("[" + ", ".join(["1" + "0" * 400] + ["0.0"] * (len(values) - 1)) + "]")
+    assert_usage_error(run_cli("cartpole_swingup", huge), "too large")
+    # A hand-edited meta block is not ours to understand, but the parameters still replay.
+    for meta in ("hand-written", {"game": "cartpole_swingup"}, {"game": {"name": 3}}):
+        odd = write_json(tmp_path / "odd.json", {"params": values, "meta": meta})
+        result = run_cli("cartpole_swingup", odd)
+        assert result.returncode == 0, result.stderr
+
+
 def test_render_without_a_display_points_to_record(swingup_file, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
@@ -112,10 +131,13 @@ def test_record_gif_of_cartpole_swingup(swingup_file, tmp_path):
     result = run_cli("cartpole_swingup", swingup_file, "--record", out, "--max_steps", "40")
     assert result.returncode == 0, result.stderr
     frames = imageio.v3.imread(out)
-    # The reset frame and one per step; GIF writers may merge identical consecutive frames.
-    assert 1 < frames.shape[0] <= 41
+    # 41 frames rendered at 100 fps, every second one kept (GIF plays at most 50 fps); Pillow
+    # may merge identical consecutive frames.
+    assert 1 < frames.shape[0] <= 21
+    assert PIL.Image.open(out).info["duration"] == 20
     assert frames.std() > 1.0
     assert not np.array_equal(frames[0], frames[-1])
+    assert os.listdir(out.parent) == ["swingup.gif"]  # the temporary file was renamed into place
 
 
 def test_record_gif_of_bullet_racecar(tmp_path):

@@ -234,6 +234,7 @@ def test_candidates_with_non_finite_rewards_rank_last_and_the_run_goes_on(tmp_pa
     completed = run_train(["tests.broken_env:NaNRewardSometimes-v0", "-n", "2", "-t", "4", "--generations", "3"]
                           + QUICK, tmp_path)
     assert "non-finite rewards; they rank last" in completed.stderr
+    assert "RuntimeWarning" not in completed.stderr  # said once by the master, not by every rank's optimizer
     history = load(tmp_path, "tests.broken_env:NaNRewardSometimes-v0.cma.1.8", ".hist.json")
     assert len(history["rows"]) == 3
     assert all(isinstance(row[history["columns"].index("fitness_mean")], float) for row in history["rows"])
