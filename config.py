@@ -245,9 +245,9 @@ def get_game(name: str) -> Game:
         module_name, env_name = name.split(":", 1)
         try:
             importlib.import_module(module_name)
-        except ImportError as error:
-            raise UnknownGameError(f"cannot import {module_name!r} for {name!r} ({error}): "
-                                   "check the module is on PYTHONPATH") from None
+        except Exception as error:  # not importable, or it failed as it loaded
+            raise UnknownGameError(f"cannot import {module_name!r} for {name!r} ({type(error).__name__}: "
+                                   f"{error}): check the module is on PYTHONPATH and imports cleanly") from None
         if env_name in gymnasium.registry:
             return replace(game_from_env_id(env_name), name=name)
     if name in gymnasium.registry:

@@ -29,6 +29,22 @@ def launcher_world_size():
     return 0
 
 
+def launcher_rank():
+    """This process's rank as its MPI launcher's environment gives it, or None outside MPI."""
+    for name in ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK"):
+        value = os.environ.get(name)
+        if value and value.isdigit():
+            return int(value)
+    return None
+
+
+def leave_stop_signals_to_the_master():
+    """Workers ignore SIGINT and SIGTERM (mpiexec forwards them to every rank): rank 0 alone
+    decides when the run stops, saves, and tells them."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
+
+
 def needs_launch():
     """True when this process must start the MPI job itself rather than take part in one."""
     return launcher_world_size() <= 1
@@ -75,7 +91,8 @@ def run_under_mpiexec(num_ranks, command):
     us; mpiexec forwards SIGINT and SIGTERM to every rank, where the master saves and stops.
     """
     argv = [find_mpiexec(), "-n", str(num_ranks)] + list(command)
-    child = subprocess.Popen(argv, env=rank_environment(), start_new_session=True,
+    # stdin: mpiexec would hand ours to rank 0, swallowing what a calling shell loop reads next.
+    child = subprocess.Popen(argv, env=rank_environment(), start_new_session=True, stdin=subprocess.DEVNULL,
                              preexec_fn=_terminate_with_parent)
 
     def forward(signum, _frame):

@@ -85,6 +85,17 @@ class Conclude:
 
 
 @dataclass
+class Ready:
+    """Worker to master, once: my environment is built (the master's silence clock restarts)."""
+
+
+@dataclass
+class Failure:
+    """Worker to master: I failed and will do nothing more; `text` says where, in one line."""
+    text: str
+
+
+@dataclass
 class Stop:
     reason: str
 

@@ -24,6 +24,9 @@ SUFFIXES = {
 }
 
 
+TEMPORARY_PREFIX = ".tmp-"
+
+
 class CheckpointError(RuntimeError):
     """A checkpoint cannot be used; the message says what to do."""
 
@@ -44,9 +47,19 @@ def temporary_beside(path):
     """
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    handle, temporary = tempfile.mkstemp(dir=directory, prefix=TEMPORARY_PREFIX, suffix="-" + os.path.basename(path))
     os.chmod(temporary, 0o666 & ~_current_umask())
     return handle, temporary
+
+
+def remove_unfinished_writes(paths):
+    """Delete the temporary files an interrupted write_atomically left beside any of `paths`."""
+    for path in paths:
+        directory = os.path.dirname(os.path.abspath(path))
+        for name in os.listdir(directory):
+            # .tmp-RANDOM-BASENAME, where mkstemp's RANDOM never holds a '-'
+            if name.startswith(TEMPORARY_PREFIX) and name[len(TEMPORARY_PREFIX):].partition("-")[2] == os.path.basename(path):
+                os.unlink(os.path.join(directory, name))
 
 
 def write_atomically(path, data):

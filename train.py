@@ -14,6 +14,13 @@ is the same whatever the layout.
 
 import os
 
+import mpi_launch
+
+# A worker rank ignores stop signals from its first moment, not only once its loop starts: a
+# Ctrl-C during start-up must not kill it with a traceback.
+if mpi_launch.launcher_rank() not in (None, 0):
+    mpi_launch.leave_stop_signals_to_the_master()
+
 # Ranks fill the cores already; one BLAS thread each (set before numpy loads).
 for _blas_threads_variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_blas_threads_variable, "1")
@@ -39,13 +46,14 @@ import numpy as np
 import cli
 import config
 import es
-import mpi_launch
 import mpi_protocol
 import run_files
 
 OPTIMIZERS = ("cma", "pepg", "ses", "openes", "ga")
 TRAIN_STREAM, EVAL_STREAM = 0, 1
 JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
+STOP_GRACE_S = 10.0  # how long workers told to stop may take to finish the episode they are in
+FAILURE_GRACE_S = 10.0  # how long a failed worker waits for the master to end the job before it does
 PERTURB_REPLICA_VARIABLE = "TRAIN_TEST_PERTURB_REPLICA_OF_RANK"  # tests: make one worker's replica drift
 
 
@@ -112,7 +120,9 @@ class Settings:
 
 
 # What a resume takes from its own command line; everything else comes from the checkpoint.
-INVOCATION_SETTINGS = ("generations", "target", "time_limit", "job_timeout", "log_dir")
+# The layout (-n, -t) is the command's too: the launcher started its ranks, and n x t is in the run's name.
+INVOCATION_SETTINGS = ("num_worker", "num_worker_trial", "generations", "target", "time_limit", "job_timeout",
+                       "log_dir")
 
 
 def switch(text):
@@ -168,7 +178,7 @@ def check_settings(settings):
         raise UsageError("--weight_decay must be zero or positive, got %s" % settings.weight_decay)
     if settings.generations is not None and settings.generations < 1:
         raise UsageError("--generations must be at least 1, got %d" % settings.generations)
-    if settings.time_limit is not None and not settings.time_limit > 0:
+    if settings.time_limit is not None and not 0 < settings.time_limit < math.inf:
         raise UsageError("--time_limit must be a positive number of seconds, got %s" % settings.time_limit)
     if not (0 <= settings.job_timeout < math.inf):
         raise UsageError("--job_timeout must be zero (no limit) or a positive number of seconds, got %s"
@@ -210,6 +220,8 @@ def check_settings(settings):
 
 def settings_from_checkpoint(saved, **overrides):
     """The Settings a checkpoint was written with (a dict), fields added since then at their defaults."""
+    if dataclasses.is_dataclass(saved):  # checkpoints written before settings were saved as a dict
+        saved = vars(saved)
     known = {field.name for field in dataclasses.fields(Settings)}
     return Settings(**dict({name: value for name, value in saved.items() if name in known}, **overrides))
 
@@ -234,7 +246,7 @@ def check_resumable(checkpoint, game):
         settings_from_checkpoint(saved["settings"])
     except run_files.CheckpointError as error:
         raise UsageError(str(error)) from None
-    except (KeyError, AttributeError, TypeError, pickle.UnpicklingError):
+    except Exception:  # a pickle of something else, or of classes this version no longer has
         raise UsageError("%s is not a checkpoint of train.py: start over with --fresh" % checkpoint) from None
     if saved_params != game.param_count:
         raise UsageError("%s holds %d parameters but %s's network has %d: start over with --fresh"
@@ -299,11 +311,12 @@ class Evolution:
             warnings.filterwarnings("ignore", message=".*fitness values are NaN or infinite", category=RuntimeWarning)
             self.optimizer.tell(np.asarray(fitness, dtype=np.float64))
         if eval_score is not None:
-            if self.best_eval_score is None or eval_score > self.best_eval_score:
+            # A non-finite evaluation (an episode whose physics blew up) is never the best.
+            if math.isfinite(eval_score) and (self.best_eval_score is None or eval_score > self.best_eval_score):
                 self.best_eval_score = eval_score
                 self.best_eval_params = evaluated_mean
                 self.best_eval_generation = self.generation
-            elif retrain:
+            elif retrain and self.best_eval_params is not None:
                 self.optimizer.set_mu(self.best_eval_params)
         self.episode_cap = episode_cap
         self.generation += 1
@@ -347,8 +360,20 @@ def plan_jobs(settings, evolution):
     return jobs
 
 
-class WorkerSilentError(RuntimeError):
+class RunEndingError(RuntimeError):
+    """The master must end the whole job; the message, one line, says why (any traceback is elsewhere)."""
+
+
+class WorkerSilentError(RunEndingError):
     """A worker returned nothing for longer than --job_timeout; the message names its rank and job."""
+
+
+class WorkerFailedError(RunEndingError):
+    """A worker reported a Failure; the message is its one-line account (rank, game, episode seed)."""
+
+
+class WorkersBusyError(RunEndingError):
+    """Workers told to stop did not, within STOP_GRACE_S: an episode that long, or a hung simulator."""
 
 
 class JobDispatcher:
@@ -404,6 +429,10 @@ class JobDispatcher:
             idle_polls = 0
             rank, message = arrived
             self.last_heard[rank] = time.monotonic()
+            if isinstance(message, mpi_protocol.Failure):
+                raise WorkerFailedError(message.text)
+            if isinstance(message, mpi_protocol.Ready):
+                continue
             if isinstance(message, mpi_protocol.ResyncRequest):
                 self.channel.send(mpi_protocol.Resync(message.generation, self.generation_state), rank)
                 self.resyncs += 1
@@ -444,10 +473,10 @@ def summarise(settings, results):
     """Fitness per candidate and the evaluation from a generation's results."""
     fitness = np.empty(settings.popsize)
     train_steps = np.zeros(settings.popsize)
-    eval_rewards = []
+    eval_rewards = {}  # by episode, so the score does not depend on the order results arrived in
     for result in results:
         if result.evaluation:
-            eval_rewards.append(result.episode_rewards[0])
+            eval_rewards[result.index] = result.episode_rewards[0]
             continue
         rewards = result.episode_rewards
         fitness[result.index] = np.min(rewards) if settings.batch_mode == "min" else np.mean(rewards)
@@ -461,7 +490,8 @@ def summarise(settings, results):
     mean_episode_steps = train_steps.sum() / (settings.popsize * settings.num_episode)
     episode_cap = 2 * int(mean_episode_steps + 1.0) if settings.cap_time else -1
     total_steps = int(sum(result.steps for result in results))
-    return fitness, total_steps, episode_cap, (np.array(eval_rewards) if eval_rewards else None)
+    return fitness, total_steps, episode_cap, (np.array([eval_rewards[index] for index in sorted(eval_rewards)])
+                                               if eval_rewards else None)
 
 
 def package_versions():
@@ -599,6 +629,7 @@ def run_master(channel, settings, game):
         for path in record.paths.values():  # --fresh: no file of the old run may pass for the new one's
             if os.path.exists(path):
                 os.unlink(path)
+    run_files.remove_unfinished_writes(record.paths.values())  # left by a run killed while saving
 
     worker_ranks = range(1, channel.size)
     for rank in worker_ranks:
@@ -657,12 +688,12 @@ def run_master(channel, settings, game):
     if pending_summary is not None:
         finish_generation(settings, record, evolution, pickle.dumps(evolution, protocol=pickle.HIGHEST_PROTOCOL),
                           pending_summary, started_at, recent_durations_s)
-    stop_workers(channel, reason)
     if evolution.generation > 0:
         print("stopped: %s; generation %d is saved in %s (continue with --resume)"
               % (reason, evolution.generation - 1, record.paths["current"]), flush=True)
     else:
         print("stopped: %s before any generation completed" % reason, flush=True)
+    stop_workers(channel, reason)
     return 0
 
 
@@ -682,8 +713,7 @@ def run_worker(channel):
     # pybullet prints from C to stdout when it connects; keep the master's log clean.
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, signal.SIG_IGN)  # the master decides when to stop and tells us
+    mpi_launch.leave_stop_signals_to_the_master()
 
     _, start = channel.receive(mpi_protocol.MASTER_RANK)
     if isinstance(start, mpi_protocol.Stop):
@@ -699,6 +729,7 @@ def run_worker(channel):
         game = config.get_game(settings.game)
         policy = model.make_model(game)
         env = model.make_env(game)
+    channel.send(mpi_protocol.Ready(), mpi_protocol.MASTER_RANK)
     inbox = collections.deque()
     concluded_at = None  # when the last Conclude arrived, until the next job starts
     idle_polls = 0
@@ -799,6 +830,9 @@ def main(argv=None):
         except (UsageError, mpi_launch.LaunchError) as error:
             print("error: %s" % error, file=sys.stderr)
             return 2
+        except KeyboardInterrupt:
+            print("stopped: interrupted while starting, before any generation", file=sys.stderr)
+            return 130
     return run_rank(argv)
 
 
@@ -827,11 +861,12 @@ def run_rank(argv):
         return run_master(channel, settings, game)
     except BaseException as error:
         # An uncaught exception on one rank would leave the others waiting forever: end the job.
-        if isinstance(error, WorkerSilentError):  # the worker's own traceback is out of reach
+        if channel.rank != mpi_protocol.MASTER_RANK:
+            report_failure(channel, error)
+        elif isinstance(error, RunEndingError):
             print("error: %s" % error, file=sys.stderr)
-        elif isinstance(error, RolloutError):
-            print("error: %s" % error, file=sys.stderr)
-            traceback.print_exc(file=sys.stderr)
+        elif isinstance(error, KeyboardInterrupt):  # Ctrl-C before the generation loop took over the signal
+            print("stopped: interrupted while starting, before any generation", file=sys.stderr)
         else:
             print("error: rank %d of %d crashed:" % (channel.rank, channel.size), file=sys.stderr)
             traceback.print_exc(file=sys.stderr)
@@ -840,16 +875,52 @@ def run_rank(argv):
         return 1
 
 
-def stop_workers(channel, reason):
-    """Tell every worker to stop and wait until each has: a rank that exits early makes mpiexec kill the rest."""
+def stop_workers(channel, reason, grace_s=STOP_GRACE_S):
+    """Tell every worker to stop and wait until each has: a rank that exits early makes mpiexec kill the rest.
+
+    A worker sees the Stop when its current episode ends; one that is still busy after `grace_s`
+    ends the job (WorkersBusyError), since all that matters is already saved.
+    """
     worker_ranks = set(range(1, channel.size))
     for rank in worker_ranks:
         channel.send(mpi_protocol.Stop(reason), rank)
+    deadline = time.monotonic() + grace_s
+    idle_polls = 0
     while worker_ranks:
-        rank, message = channel.receive()
+        arrived = channel.poll()
+        if arrived is None:
+            if time.monotonic() > deadline:
+                raise WorkersBusyError(
+                    "rank%s %s still in an episode %.0f s after being told to stop; ending the job"
+                    % ("s" if len(worker_ranks) > 1 else "", ", ".join(map(str, sorted(worker_ranks))), grace_s))
+            mpi_protocol.idle_sleep(idle_polls)
+            idle_polls += 1
+            continue
+        idle_polls = 0
+        rank, message = arrived
+        if isinstance(message, mpi_protocol.Failure):
+            raise WorkerFailedError(message.text)
         if isinstance(message, mpi_protocol.Stop):  # results still in flight are dropped
             worker_ranks.discard(rank)
     channel.flush()
+
+
+def report_failure(channel, error):
+    """On a worker: tell the master why this rank cannot go on, and let it end the job.
+
+    The master ends it once the generation it may be saving is on disk; if it has not within
+    FAILURE_GRACE_S (it is gone, or stuck), this rank ends it.
+    """
+    if isinstance(error, RolloutError):
+        text = str(error)
+    else:
+        text = "rank %d of %d crashed: %s: %s" % (channel.rank, channel.size, type(error).__name__, error)
+    traceback.print_exc(file=sys.stderr)
+    sys.stderr.flush()
+    channel.send(mpi_protocol.Failure(text), mpi_protocol.MASTER_RANK)
+    time.sleep(FAILURE_GRACE_S)
+    print("error: %s" % text, file=sys.stderr, flush=True)
+    channel.comm.Abort(1)
 
 
 if __name__ == "__main__":

@@ -39,6 +39,21 @@ class HangsInStep(StepCountingEnv):
         return np.zeros(2, np.float32), 0.0, False, False, {}
 
 
+class FailsInTheSecondGeneration(StepCountingEnv):
+    """Raises on its sixth reset: one when the env is made, then with one worker and -t 4 the
+    first job of generation 1."""
+
+    def reset(self, *, seed=None, options=None):
+        self.resets = getattr(self, "resets", 0) + 1
+        if self.resets == 6:
+            raise RuntimeError("simulated failure in the second generation")
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        self.steps += 1
+        return np.zeros(2, np.float32), float(action[0]), self.steps >= 3, False, {}
+
+
 class NaNRewardSometimes(StepCountingEnv):
     """Returns a NaN reward in about half of its episodes (decided by the episode's seed)."""
 
@@ -55,4 +70,5 @@ class NaNRewardSometimes(StepCountingEnv):
 
 gymnasium.register(id="BrokenAfterSteps-v0", entry_point=BrokenAfterSteps, max_episode_steps=100)
 gymnasium.register(id="HangsInStep-v0", entry_point=HangsInStep, max_episode_steps=100)
+gymnasium.register(id="FailsInTheSecondGeneration-v0", entry_point=FailsInTheSecondGeneration)
 gymnasium.register(id="NaNRewardSometimes-v0", entry_point=NaNRewardSometimes)

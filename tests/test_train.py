@@ -85,8 +85,12 @@ def test_resumed_history_equals_the_uninterrupted_one(tmp_path):
     run_train(common + ["--generations", "2"], tmp_path / "resumed")
     refused = run_train(common + ["--generations", "5"], tmp_path / "resumed", expect_status=2)
     assert "--resume" in refused.stderr and "Traceback" not in refused.stderr
-    resumed_run = run_train(common + ["--generations", "5", "--resume", "--sigma_init", "0.9"], tmp_path / "resumed")
+    # Resumed with another layout of the same population, which changes nothing but the ranks.
+    relaid = [argument if argument not in ("2", "4") else {"2": "4", "4": "2"}[argument] for argument in common]
+    assert relaid[relaid.index("-n") + 1] == "4" and relaid[relaid.index("-t") + 1] == "2"
+    resumed_run = run_train(relaid + ["--generations", "5", "--resume", "--sigma_init", "0.9"], tmp_path / "resumed")
     assert "note: --sigma_init 0.9 is ignored: a resumed run keeps its checkpoint's 0.5" in resumed_run.stdout
+    assert "--num_worker" not in resumed_run.stdout and "4 workers" in resumed_run.stdout
     name = "%s.cma.1.8" % GAME
     straight = load(tmp_path / "straight", name, ".hist.json")
     resumed = load(tmp_path / "resumed", name, ".hist.json")
@@ -103,6 +107,30 @@ def test_fresh_leaves_no_file_of_the_old_run(tmp_path):
     assert not os.path.exists(os.path.join(tmp_path, name + ".best.json"))
     assert len(load(tmp_path, name, ".hist.json")["rows"]) == 1
     assert load(tmp_path, name, ".log.json")["rows"] == []
+
+
+def test_evaluations_ignore_arrival_order_and_a_nan_one_is_never_the_best():
+    import numpy as np
+
+    import es
+    import mpi_protocol
+    import train
+
+    settings = train.parse_settings([GAME, "-n", "1", "-t", "2"])
+    rewards = np.random.default_rng(0).normal(100.0, 30.0, 32)
+    results = [mpi_protocol.Result(0, index, False, np.array([1.0]), 10, 0.0, 0.0) for index in range(2)]
+    results += [mpi_protocol.Result(0, index, True, np.array([rewards[index]]), 10, 0.0, 0.0) for index in range(32)]
+    scores = set()
+    for seed in range(50):
+        order = np.random.default_rng(seed).permutation(len(results))
+        scores.add(float(np.mean(train.summarise(settings, [results[i] for i in order])[3])))
+    assert len(scores) == 1
+
+    evolution = train.Evolution(es.make_optimizer("cma", 6, 8, seed=1))
+    evolution.conclude(np.arange(8.0), float("nan"), -1, retrain=True)
+    assert evolution.best_eval_score is None
+    evolution.conclude(np.arange(8.0), 5.0, -1, retrain=True)
+    assert evolution.best_eval_score == 5.0 and evolution.best_eval_generation == 1
 
 
 def test_a_checkpoint_from_before_a_setting_existed_resumes_with_its_default():
@@ -144,6 +172,8 @@ def test_retrain_returns_to_the_best_evaluated_mean(optimizer):
     ([GAME, "-s", "-4"], "--seed_start"),
     ([GAME, "--generations", "0"], "--generations"),
     ([GAME, "--job_timeout", "-1"], "--job_timeout"),
+    ([GAME, "--time_limit", "inf"], "--time_limit"),
+    ([":NoModule-v0"], "cannot import"),
     ([GAME, "-n", "lots"], "invalid int value"),
     ([GAME, "-o", "ga", "-n", "2", "-t", "4"], "keeps no member"),
 ])
@@ -181,6 +211,52 @@ def test_a_hung_environment_ends_the_job_after_the_job_timeout(tmp_path):
     assert "has returned nothing for 3 s" in completed.stderr and "--job_timeout" in completed.stderr
     assert "HangsInStep" in completed.stderr and "episode seed" in completed.stderr
     assert "Traceback" not in completed.stderr
+
+
+def test_a_worker_failing_early_in_a_generation_keeps_the_one_before(tmp_path):
+    game = "tests.broken_env:FailsInTheSecondGeneration-v0"
+    completed = run_train([game, "-n", "1", "-t", "4", "--generations", "5"] + QUICK, tmp_path,
+                          expect_status=None, timeout=60)
+    assert completed.returncode != 0
+    assert "generation 1, candidate 0" in completed.stderr and "second generation" in completed.stderr
+    name = "%s.cma.1.4" % game
+    assert [row[0] for row in load(tmp_path, name, ".hist.json")["rows"]] == [0]  # generation 0 is on disk
+    assert load(tmp_path, name, ".json")["generation"] == 1
+    assert not [entry for entry in os.listdir(tmp_path) if entry.startswith(".tmp-")]
+
+
+def test_a_stop_signal_ends_a_run_whose_worker_hangs(tmp_path):
+    command = [sys.executable, os.path.join(ROOT, "train.py"), "tests.broken_env:HangsInStep-v0", "-n", "2", "-t", "2",
+               "--log_dir", str(tmp_path)]
+    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(4)  # started, and both workers stuck in their first episode
+    process.send_signal(signal.SIGTERM)
+    started = time.monotonic()
+    _, stderr = process.communicate(timeout=60)
+    assert time.monotonic() - started < 25
+    assert process.returncode != 0
+    assert "still in an episode" in stderr and "Traceback" not in stderr
+
+
+def test_the_launcher_leaves_stdin_to_the_caller(tmp_path):
+    lines = tmp_path / "lines.txt"
+    lines.write_text("a\nb\nc\n")
+    with open(lines) as stdin:
+        command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "1", "-t", "2", "--generations", "1",
+                   "--log_dir", str(tmp_path / "log")]
+        subprocess.run(command, cwd=ROOT, stdin=stdin, capture_output=True, timeout=60, check=True)
+        assert os.lseek(stdin.fileno(), 0, os.SEEK_CUR) == 0  # a shell loop reading it gets every line
+
+
+@pytest.mark.parametrize("delay_s", [0.3, 1.5])
+def test_ctrl_c_while_starting_stops_without_a_traceback(tmp_path, delay_s):
+    command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "2", "-t", "4", "--log_dir", str(tmp_path)]
+    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(delay_s)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=30)
+    assert "Traceback" not in stderr, stderr
+    assert "stopped" in stderr or process.returncode == 0
 
 
 LONG_RUN = 150  # generations: many more than pass before a background run is interrupted
