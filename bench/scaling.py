@@ -5,6 +5,10 @@
 
 For each game it trains the same population (16) with 1 worker and with 2 workers and prints
 the generation throughput of each and their ratio (the issue asks for at least 1.8x on 2 cores).
+Both runs have the same history, so generation g is the same work in each: the speed-up is the
+median over generations of one[g] / two[g]. With --repeats R the pair of runs is repeated
+R times, alternating, and the range of the R speed-ups is printed too (the machine is shared:
+a burst of someone else's load hits one run of a pair, and shows as spread between repeats).
 For each run it prints what share of a generation went to the master's optimizer (ask and
 tell), to synchronisation (the fitness vector's way to every replica, their updates and the
 next jobs' arrival: optimizer plus communication on the critical path), and the workers' idle
@@ -43,23 +47,29 @@ def main():
     parser.add_argument("--games", nargs="+", default=["bullet_ant", "bullet_racecar"])
     parser.add_argument("--generations", type=int, default=8)
     parser.add_argument("--population", type=int, default=16)
+    parser.add_argument("--repeats", type=int, default=1, help="pairs of runs per game, alternating")
     args = parser.parse_args()
-    print("%-16s %8s %12s %10s %9s %12s %7s %7s" % ("game", "workers", "s/generation", "steps/s", "speed-up",
-                                                    "optimizer %", "sync %", "idle %"))
+    print("%-16s %8s %12s %10s %9s %14s %12s %7s %7s" % (
+        "game", "workers", "s/generation", "steps/s", "speed-up", "(of repeats)", "optimizer %", "sync %", "idle %"))
     for game in args.games:
+        runs = {1: [], 2: []}
         with tempfile.TemporaryDirectory() as log_dir:
-            one = train(game, 1, args.population, args.generations, os.path.join(log_dir, "one"))
-            two = train(game, 2, args.population // 2, args.generations, os.path.join(log_dir, "two"))
-        for workers, run in ((1, one), (2, two)):
-            seconds = float(np.median(run["duration_s"]))
-            steps_per_s = float(np.sum(run["steps"]) / np.sum(run["duration_s"]))
-            speed_up = float(np.median(one["duration_s"]) / seconds)
-            optimizer_share = 100 * float(np.sum(run["optimizer_s"]) / np.sum(run["duration_s"]))
-            sync_share = 100 * float(np.sum(run["sync_s"]) / np.sum(run["duration_s"]))
-            idle_share = 100 * (1 - float(np.mean(run["worker_busy"])))
-            print("%-16s %8d %12.3f %10.0f %9.2f %12.2f %7.2f %7.2f"
-                  % (game, workers, seconds, steps_per_s, speed_up, optimizer_share, sync_share, idle_share),
-                  flush=True)
+            for _ in range(args.repeats):
+                runs[1].append(train(game, 1, args.population, args.generations, os.path.join(log_dir, "one")))
+                runs[2].append(train(game, 2, args.population // 2, args.generations, os.path.join(log_dir, "two")))
+        speed_ups = [float(np.median(one["duration_s"] / two["duration_s"])) for one, two in zip(runs[1], runs[2])]
+        for workers in (1, 2):
+            duration_s = np.concatenate([run["duration_s"] for run in runs[workers]])
+            total_s = float(np.sum(duration_s))
+            steps_per_s = float(sum(np.sum(run["steps"]) for run in runs[workers]) / total_s)
+            optimizer_share = 100 * float(sum(np.sum(run["optimizer_s"]) for run in runs[workers]) / total_s)
+            sync_share = 100 * float(sum(np.sum(run["sync_s"]) for run in runs[workers]) / total_s)
+            idle_share = 100 * (1 - float(np.mean(np.concatenate([run["worker_busy"] for run in runs[workers]]))))
+            speed_up, spread = (1.0, "") if workers == 1 else (
+                float(np.median(speed_ups)), "%.2f-%.2f" % (min(speed_ups), max(speed_ups)))
+            print("%-16s %8d %12.3f %10.0f %9.2f %14s %12.2f %7.2f %7.2f"
+                  % (game, workers, float(np.median(duration_s)), steps_per_s, speed_up, spread, optimizer_share,
+                     sync_share, idle_share), flush=True)
     return 0
 
 
