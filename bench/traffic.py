@@ -1,6 +1,7 @@
 """Bytes a worker receives per generation, for each optimizer, at n = 100 and n = 10000 parameters.
 
     python bench/traffic.py            # launches itself under mpiexec with 3 ranks (2 workers)
+    python bench/traffic.py --sizes 10 1000 --generations 2
 
 It drives the trainer's own pieces (train.Evolution, train.plan_jobs, train.JobDispatcher and
 mpi_protocol.Channel) with a sphere fitness in place of rollouts, so the counts are the real
@@ -8,6 +9,7 @@ pickled messages of a run: the Jobs a worker is handed and the Conclude that end
 generation. The one-off Start message (the optimizer's whole state) is reported separately.
 """
 
+import argparse
 import os
 import sys
 
@@ -16,8 +18,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import mpi_launch  # noqa: E402
 
 POPSIZE = 32
-GENERATIONS = 5
-SIZES = (100, 10000)
+
+
+def parse_args():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[100, 10000], help="parameter counts")
+    parser.add_argument("--generations", type=int, default=5)
+    return parser.parse_args()
 
 
 def settings_for(optimizer_name):
@@ -27,7 +34,7 @@ def settings_for(optimizer_name):
                           eval_steps=10**9)
 
 
-def master(channel):
+def master(channel, args):
     import numpy as np
 
     import es
@@ -37,13 +44,13 @@ def master(channel):
     print("%-8s %8s %14s %18s %16s" % ("optimizer", "params", "start bytes", "bytes/generation", "per parameter"))
     worker_ranks = range(1, channel.size)
     for optimizer_name in train.OPTIMIZERS:
-        for num_params in SIZES:
+        for num_params in args.sizes:
             settings = settings_for(optimizer_name)
             evolution = train.Evolution(es.make_optimizer(optimizer_name, num_params, POPSIZE, seed=1))
             for rank in worker_ranks:
                 channel.send(mpi_protocol.Start(settings, evolution), rank)
-            dispatcher = train.JobDispatcher(channel, worker_ranks)
-            for _ in range(GENERATIONS):
+            dispatcher = train.JobDispatcher(channel, worker_ranks, settings.game)
+            for _ in range(args.generations):
                 dispatcher.start(train.plan_jobs(settings, evolution), None)
                 results = dispatcher.finish(lambda: False)
                 fitness = np.empty(POPSIZE)
@@ -60,14 +67,14 @@ def master(channel):
                 _, message = channel.receive()
                 counts.append(message)
             start_bytes = float(np.mean([count[0] for count in counts]))
-            per_generation = float(np.mean([count[1] for count in counts])) / GENERATIONS
+            per_generation = float(np.mean([count[1] for count in counts])) / args.generations
             print("%-8s %8d %14.0f %18.0f %16.4f" % (optimizer_name, num_params, start_bytes, per_generation,
                                                       per_generation / num_params), flush=True)
     for rank in worker_ranks:
         channel.send(None, rank)
 
 
-def worker(channel):
+def worker(channel, args):
     import numpy as np
 
     import mpi_protocol
@@ -96,14 +103,21 @@ def worker(channel):
 
 
 def main():
+    args = parse_args()
     if mpi_launch.needs_launch():
-        return mpi_launch.run_under_mpiexec(3, [sys.executable, os.path.abspath(__file__)])
+        return mpi_launch.run_under_mpiexec(3, [sys.executable, os.path.abspath(__file__)] + sys.argv[1:])
     from mpi4py import MPI
 
     import mpi_protocol
 
     channel = mpi_protocol.Channel(MPI.COMM_WORLD)
-    (master if channel.rank == 0 else worker)(channel)
+    try:
+        (master if channel.rank == 0 else worker)(channel, args)
+    except BaseException:  # one rank failing must not leave the others waiting
+        import traceback
+
+        traceback.print_exc()
+        MPI.COMM_WORLD.Abort(1)
     return 0
 
 

@@ -1,0 +1,61 @@
+"""The bench/ scripts at toy sizes: they must keep running as the code they measure changes.
+
+Their figures are checked only where a figure does not depend on the machine's speed (the
+bytes a worker receives); timings are only checked for being there.
+"""
+
+import os
+import re
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_bench(script, *args, timeout=180):
+    completed = subprocess.run([sys.executable, os.path.join(ROOT, "bench", script), *args], cwd=ROOT,
+                               capture_output=True, text=True, timeout=timeout)
+    assert completed.returncode == 0, completed.stdout + completed.stderr
+    return completed.stdout
+
+
+def table_rows(output, first_column_pattern):
+    return [line.split() for line in output.splitlines() if re.match(first_column_pattern, line)]
+
+
+def test_traffic_per_generation_does_not_grow_with_the_network():
+    rows = table_rows(run_bench("traffic.py", "--sizes", "10", "1000", "--generations", "2"),
+                      r"(cma|pepg|ses|openes|ga)\s")
+    by_optimizer = {}
+    for optimizer, params, start_bytes, per_generation, _ in rows:
+        by_optimizer.setdefault(optimizer, {})[int(params)] = (float(start_bytes), float(per_generation))
+    assert sorted(by_optimizer) == ["cma", "ga", "openes", "pepg", "ses"]
+    for optimizer, sizes in by_optimizer.items():
+        assert sizes[10][1] == sizes[1000][1] > 0, optimizer    # per generation: the same bytes
+        assert sizes[1000][0] > sizes[10][0], optimizer          # only the one-off start message grows
+
+
+def test_scaling_prints_both_layouts():
+    rows = table_rows(run_bench("scaling.py", "--games", "bullet_racecar", "--generations", "2",
+                                "--population", "4"), r"bullet_racecar\s")
+    assert [row[1] for row in rows] == ["1", "2"]
+    assert all(float(row[2]) > 0 for row in rows)
+
+
+def test_rollout_overhead_ratio_is_printed():
+    output = run_bench("rollout.py", "--episodes", "1", "--episode_len", "30", "--repeats", "1")
+    ratio = float(re.search(r"ratio simulate / raw env.step \(same actions\): ([0-9.]+)", output).group(1))
+    assert 0.5 < ratio < 5
+
+
+def test_rastrigin_ranks_all_four_optimizers():
+    output = run_bench("rastrigin.py", "--generations", "10", "--seeds", "0", "--overhead-generations", "1",
+                       "--sizes", "100")
+    ranking = re.search(r"ranking by median at generation 10: (.*)", output).group(1)
+    assert sorted(re.findall(r"(CMA-ES|PEPG|OpenAI-ES|GA) \(", ranking)) == ["CMA-ES", "GA", "OpenAI-ES", "PEPG"]
+
+
+def test_solve_rate_reports_every_seed():
+    output = run_bench("solve_rate.py", "--seeds", "0", "1", "--", "cartpole_swingup", "-n", "1", "-t", "4",
+                       "--generations", "2", "--eval_steps", "1", "--eval_episodes", "2")
+    assert [row[0] for row in table_rows(output, r"\s+\d+\s+-?[0-9.]+\s")] == ["0", "1"]
