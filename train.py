@@ -162,6 +162,14 @@ def parse_settings(argv):
     return Settings(**vars(build_parser().parse_args(argv)))
 
 
+def settings_given(argv):
+    """The names of the settings `argv` spells out, defaults left out."""
+    not_given = object()  # not a string, so argparse leaves it as it is
+    parser = build_parser()
+    parser.set_defaults(**{field.name: not_given for field in dataclasses.fields(Settings)})
+    return {name for name, value in vars(parser.parse_args(argv)).items() if value is not not_given}
+
+
 def check_settings(settings):
     """Catch nonsense before any rank starts; returns the game. Raises UsageError."""
     positive = ("num_worker", "num_worker_trial", "num_episode", "eval_steps", "eval_episodes")
@@ -226,13 +234,13 @@ def settings_from_checkpoint(saved, **overrides):
     return Settings(**dict({name: value for name, value in saved.items() if name in known}, **overrides))
 
 
-def ignored_on_resume(command_settings, saved_settings):
-    """A note for each setting the resume command changed that the checkpoint's value overrides."""
+def ignored_on_resume(command_settings, saved_settings, names_given):
+    """A note for each setting the resume command gave (`names_given`) that the checkpoint's value overrides."""
     notes = []
-    for field in dataclasses.fields(Settings):
-        given, kept = getattr(command_settings, field.name), getattr(saved_settings, field.name)
-        if field.name not in INVOCATION_SETTINGS and given != field.default and given != kept:
-            notes.append("note: --%s %s is ignored: a resumed run keeps its checkpoint's %s" % (field.name, given, kept))
+    for name in sorted(names_given - set(INVOCATION_SETTINGS)):
+        given, kept = getattr(command_settings, name), getattr(saved_settings, name)
+        if given != kept:
+            notes.append("note: --%s %s is ignored: a resumed run keeps its checkpoint's %s" % (name, given, kept))
     return notes
 
 
@@ -606,7 +614,8 @@ def stop_reason(settings, evolution, last_eval_score, invocation_elapsed_s):
     return None
 
 
-def run_master(channel, settings, game):
+def run_master(channel, settings, game, names_given=frozenset()):
+    """Run the generation loop; `names_given` are the settings the command line spelled out."""
     interrupted = []
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda number, _frame: interrupted.append(number))
@@ -616,7 +625,7 @@ def run_master(channel, settings, game):
         saved = run_files.read_checkpoint(record.paths["checkpoint"])
         invocation = {name: getattr(settings, name) for name in INVOCATION_SETTINGS}
         command_settings, settings = settings, settings_from_checkpoint(saved["settings"], resume=True, **invocation)
-        for note in ignored_on_resume(command_settings, settings):
+        for note in ignored_on_resume(command_settings, settings, set(names_given)):
             print(note, flush=True)
         record.settings = settings
         evolution = pickle.loads(saved["evolution"])
@@ -858,7 +867,7 @@ def run_rank(argv):
             print("error: training needs at least 2 MPI ranks (a master and a worker): use -np 2 or more",
                   file=sys.stderr, flush=True)
             return 2
-        return run_master(channel, settings, game)
+        return run_master(channel, settings, game, settings_given(argv))
     except BaseException as error:
         # An uncaught exception on one rank would leave the others waiting forever: end the job.
         if channel.rank != mpi_protocol.MASTER_RANK:

@@ -88,8 +88,11 @@ def test_resumed_history_equals_the_uninterrupted_one(tmp_path):
     # Resumed with another layout of the same population, which changes nothing but the ranks.
     relaid = [argument if argument not in ("2", "4") else {"2": "4", "4": "2"}[argument] for argument in common]
     assert relaid[relaid.index("-n") + 1] == "4" and relaid[relaid.index("-t") + 1] == "2"
-    resumed_run = run_train(relaid + ["--generations", "5", "--resume", "--sigma_init", "0.9"], tmp_path / "resumed")
+    resumed_run = run_train(relaid + ["--generations", "5", "--resume", "--sigma_init", "0.9", "-o", "cma",
+                                      "--weight_decay", "0.01"], tmp_path / "resumed")
     assert "note: --sigma_init 0.9 is ignored: a resumed run keeps its checkpoint's 0.5" in resumed_run.stdout
+    assert "--optimizer" not in resumed_run.stdout  # given, but as the checkpoint has it
+    assert "note: --weight_decay 0.01 is ignored: a resumed run keeps its checkpoint's None" in resumed_run.stdout
     assert "--num_worker" not in resumed_run.stdout and "4 workers" in resumed_run.stdout
     name = "%s.cma.1.8" % GAME
     straight = load(tmp_path / "straight", name, ".hist.json")
