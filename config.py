@@ -313,7 +313,28 @@ def game_from_env_id(env_id: str) -> Game:
     )
 
 
-def main() -> int:
+def markdown_table() -> str:
+    """The named games as the README's table: environment, network and parameter count."""
+    lines = ["| game | environment | inputs | hidden | outputs | activation | output noise | time input | parameters |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for game in GAMES.values():
+        hidden = ", ".join(str(size) for size in game.layers if size)
+        noise = "".join("T" if flag else "F" for flag in game.output_noise)
+        time_input = f"t/{game.time_factor}" if game.time_factor else "-"
+        lines.append(f"| `{game.name}` | {game.env_id} | {game.input_size} | {hidden} | {game.output_size} | "
+                     f"{game.activation} | {noise} | {time_input} | {game.param_count} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv == ["--markdown"]:
+        print(markdown_table())
+        return 0
+    if argv:
+        print("usage: python config.py [--markdown]   (lists the named games; --markdown as the README's table)",
+              file=sys.stderr)
+        return 2
     for game in GAMES.values():
         print(f"{game.name:28s} {game.param_count:6d}  {game.env_id:36s} {game.description}")
     return 0
