@@ -335,8 +335,12 @@ def main(argv=None) -> int:
         print("usage: python config.py [--markdown]   (lists the named games; --markdown as the README's table)",
               file=sys.stderr)
         return 2
-    for game in GAMES.values():
-        print(f"{game.name:28s} {game.param_count:6d}  {game.env_id:36s} {game.description}")
+    try:
+        for game in GAMES.values():
+            print(f"{game.name:28s} {game.param_count:6d}  {game.env_id:36s} {game.description}")
+        sys.stdout.flush()
+    except BrokenPipeError:  # `python config.py | head`: the reader has all it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 
