@@ -38,6 +38,30 @@ def launcher_rank():
     return None
 
 
+def handle_stop_signals_while_starting():
+    """In an MPI rank, from its first moment until the generation loop takes over: workers
+    ignore SIGINT/SIGTERM for good, and rank 0 ends at once with one line, no traceback (mpiexec
+    then ends the other ranks). Outside MPI nothing changes."""
+    rank = launcher_rank()
+    if rank is None:
+        return
+    if rank != 0:
+        leave_stop_signals_to_the_master()
+        return
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, _stop_while_starting)
+
+
+def _stop_while_starting(_signum, _frame):
+    """Rank 0, before its loop: end the whole job. A plain exit would leave the workers waiting
+    for it; mpiexec ends them when a rank aborts or is killed."""
+    os.write(2, b"stopped: interrupted while starting, before any generation\n")
+    mpi = sys.modules.get("mpi4py.MPI")  # imported means initialised
+    if mpi is not None:
+        mpi.COMM_WORLD.Abort(130)
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
 def leave_stop_signals_to_the_master():
     """Workers ignore SIGINT and SIGTERM (mpiexec forwards them to every rank): rank 0 alone
     decides when the run stops, saves, and tells them."""

@@ -16,10 +16,9 @@ import os
 
 import mpi_launch
 
-# A worker rank ignores stop signals from its first moment, not only once its loop starts: a
-# Ctrl-C during start-up must not kill it with a traceback.
-if mpi_launch.launcher_rank() not in (None, 0):
-    mpi_launch.leave_stop_signals_to_the_master()
+# From a rank's first moment, before the imports below: a Ctrl-C during start-up must not end
+# it with a traceback.
+mpi_launch.handle_stop_signals_while_starting()
 
 # Ranks fill the cores already; one BLAS thread each (set before numpy loads).
 for _blas_threads_variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -874,8 +873,6 @@ def run_rank(argv):
             report_failure(channel, error)
         elif isinstance(error, RunEndingError):
             print("error: %s" % error, file=sys.stderr)
-        elif isinstance(error, KeyboardInterrupt):  # Ctrl-C before the generation loop took over the signal
-            print("stopped: interrupted while starting, before any generation", file=sys.stderr)
         else:
             print("error: rank %d of %d crashed:" % (channel.rank, channel.size), file=sys.stderr)
             traceback.print_exc(file=sys.stderr)

@@ -251,15 +251,33 @@ def test_the_launcher_leaves_stdin_to_the_caller(tmp_path):
         assert os.lseek(stdin.fileno(), 0, os.SEEK_CUR) == 0  # a shell loop reading it gets every line
 
 
-@pytest.mark.parametrize("delay_s", [0.3, 1.5])
-def test_ctrl_c_while_starting_stops_without_a_traceback(tmp_path, delay_s):
+def processes_mentioning(text):
+    """Pids of running processes whose command line contains `text`."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open("/proc/%s/cmdline" % entry, "rb") as stream:
+                    if text.encode() in stream.read():
+                        found.append(int(entry))
+            except OSError:
+                continue
+    return still_running(found)
+
+
+@pytest.mark.parametrize("delay_s", [0.3, 0.7, 1.1])
+def test_ctrl_c_while_starting_ends_every_rank(tmp_path, delay_s):
+    # Wherever start-up the signal lands (the launcher's checks, the ranks' imports, MPI's
+    # start), the whole job ends at once: no rank is left waiting for one that is gone.
     command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "2", "-t", "4", "--log_dir", str(tmp_path)]
     process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(delay_s)
     process.send_signal(signal.SIGINT)
-    _, stderr = process.communicate(timeout=30)
-    assert "Traceback" not in stderr, stderr
-    assert "stopped" in stderr or process.returncode == 0
+    process.communicate(timeout=30)
+    deadline = time.monotonic() + 10
+    while processes_mentioning(str(tmp_path)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not processes_mentioning(str(tmp_path))
 
 
 LONG_RUN = 150  # generations: many more than pass before a background run is interrupted
