@@ -13,6 +13,7 @@ import sys
 
 # Variables an MPI launcher sets in each rank's environment (MPICH/Hydra, Open MPI, PMIx, Slurm).
 _WORLD_SIZE_VARIABLES = ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE")
+_RANK_VARIABLES = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK")
 _LAUNCHER_VARIABLE_PREFIXES = ("PMI_", "PMIX_", "OMPI_", "MPI_LOCAL", "HYDRA_", "HYDI_")
 
 
@@ -20,22 +21,23 @@ class LaunchError(RuntimeError):
     """MPI cannot be started; the message says what to install or set."""
 
 
-def launcher_world_size():
-    """The number of ranks an MPI launcher started this process among, or 0 outside MPI."""
-    for name in _WORLD_SIZE_VARIABLES:
-        value = os.environ.get(name)
-        if value and value.isdigit():
-            return int(value)
-    return 0
-
-
-def launcher_rank():
-    """This process's rank as its MPI launcher's environment gives it, or None outside MPI."""
-    for name in ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK"):
+def _first_number_in_environment(names):
+    """The value of the first of `names` set to a whole number in the environment, else None."""
+    for name in names:
         value = os.environ.get(name)
         if value and value.isdigit():
             return int(value)
     return None
+
+
+def launcher_world_size():
+    """The number of ranks an MPI launcher started this process among, or 0 outside MPI."""
+    return _first_number_in_environment(_WORLD_SIZE_VARIABLES) or 0
+
+
+def launcher_rank():
+    """This process's rank as its MPI launcher's environment gives it, or None outside MPI."""
+    return _first_number_in_environment(_RANK_VARIABLES)
 
 
 def handle_stop_signals_while_starting():

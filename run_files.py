@@ -54,11 +54,13 @@ def temporary_beside(path):
 
 def remove_unfinished_writes(paths):
     """Delete the temporary files an interrupted write_atomically left beside any of `paths`."""
+    basenames_by_directory = {}
     for path in paths:
-        directory = os.path.dirname(os.path.abspath(path))
+        basenames_by_directory.setdefault(os.path.dirname(os.path.abspath(path)), set()).add(os.path.basename(path))
+    for directory, basenames in basenames_by_directory.items():
         for name in os.listdir(directory):
             # .tmp-RANDOM-BASENAME, where mkstemp's RANDOM never holds a '-'
-            if name.startswith(TEMPORARY_PREFIX) and name[len(TEMPORARY_PREFIX):].partition("-")[2] == os.path.basename(path):
+            if name.startswith(TEMPORARY_PREFIX) and name[len(TEMPORARY_PREFIX):].partition("-")[2] in basenames:
                 os.unlink(os.path.join(directory, name))
 
 

@@ -16,9 +16,19 @@ QUICK = ["-e", "1", "--eval_steps", "2", "--eval_episodes", "2", "--sigma_init",
 VARYING_COLUMNS = {"elapsed_s", "steps_per_s", "duration_s", "optimizer_s", "sync_s", "worker_busy"}  # wall-clock figures differ from run to run
 
 
+def train_command(args, log_dir, launcher=()):
+    return list(launcher) + [sys.executable, os.path.join(ROOT, "train.py")] + list(args) + ["--log_dir", str(log_dir)]
+
+
+def start_train(args, log_dir):
+    """train.py running in the background, its output captured."""
+    return subprocess.Popen(train_command(args, log_dir), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
 def run_train(args, log_dir, launcher=(), timeout=240, expect_status=0):
-    command = list(launcher) + [sys.executable, os.path.join(ROOT, "train.py")] + list(args) + ["--log_dir", str(log_dir)]
-    completed = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    completed = subprocess.run(train_command(args, log_dir, launcher), cwd=ROOT, capture_output=True, text=True,
+                               timeout=timeout)
     if expect_status is not None:
         assert completed.returncode == expect_status, completed.stdout + completed.stderr
     return completed
@@ -229,9 +239,7 @@ def test_a_worker_failing_early_in_a_generation_keeps_the_one_before(tmp_path):
 
 
 def test_a_stop_signal_ends_a_run_whose_worker_hangs(tmp_path):
-    command = [sys.executable, os.path.join(ROOT, "train.py"), "tests.broken_env:HangsInStep-v0", "-n", "2", "-t", "2",
-               "--log_dir", str(tmp_path)]
-    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = start_train(["tests.broken_env:HangsInStep-v0", "-n", "2", "-t", "2"], tmp_path)
     time.sleep(4)  # started, and both workers stuck in their first episode
     process.send_signal(signal.SIGTERM)
     started = time.monotonic()
@@ -245,8 +253,7 @@ def test_the_launcher_leaves_stdin_to_the_caller(tmp_path):
     lines = tmp_path / "lines.txt"
     lines.write_text("a\nb\nc\n")
     with open(lines) as stdin:
-        command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "1", "-t", "2", "--generations", "1",
-                   "--log_dir", str(tmp_path / "log")]
+        command = train_command([GAME, "-n", "1", "-t", "2", "--generations", "1"], tmp_path / "log")
         subprocess.run(command, cwd=ROOT, stdin=stdin, capture_output=True, timeout=60, check=True)
         assert os.lseek(stdin.fileno(), 0, os.SEEK_CUR) == 0  # a shell loop reading it gets every line
 
@@ -269,8 +276,7 @@ def processes_mentioning(text):
 def test_ctrl_c_while_starting_ends_every_rank(tmp_path, delay_s):
     # Wherever start-up the signal lands (the launcher's checks, the ranks' imports, MPI's
     # start), the whole job ends at once: no rank is left waiting for one that is gone.
-    command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "2", "-t", "4", "--log_dir", str(tmp_path)]
-    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = start_train([GAME, "-n", "2", "-t", "4"], tmp_path)
     time.sleep(delay_s)
     process.send_signal(signal.SIGINT)
     process.communicate(timeout=30)
@@ -292,9 +298,7 @@ def uninterrupted_history(tmp_path_factory):
 
 def start_training_and_wait_for_a_generation(log_dir):
     """A long cartpole run in the background, returned once its first generation is on disk."""
-    command = [sys.executable, os.path.join(ROOT, "train.py"), GAME, "-n", "2", "-t", "4",
-               "--log_dir", str(log_dir)] + QUICK
-    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = start_train([GAME, "-n", "2", "-t", "4"] + QUICK, log_dir)
     deadline = time.monotonic() + 60
     while not os.path.exists(os.path.join(log_dir, "%s.cma.1.8.hist.json" % GAME)) and time.monotonic() < deadline:
         time.sleep(0.2)
