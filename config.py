@@ -41,9 +41,13 @@ class UnsupportedEnvError(UnknownGameError):
 class Game:
     """One trainable task: an environment and the policy network that plays it.
 
+    layers are the hidden sizes, first to last; a 0 is no layer (estool's (10, 0) is one hidden
+    layer of 10) and () is a linear policy.
     output_noise[i] says whether layer i (hidden 1, hidden 2, output) has an evolved log-std per
     unit; as in estool it is indexed by layer, so a one-hidden-layer net (layers[1] == 0) uses
-    entries 0 and 1 and ignores entry 2.
+    entries 0 and 1 and ignores entry 2. Missing entries are False.
+    alive_bonus: the per-step reward the env pays for not having fallen (pybullet's walkers),
+    which --remove_alive_bonus subtracts from training rewards; 0 where there is none.
     action_mode: 'raw' passes the output vector to env.step as it is (estool's games);
     'scale' maps tanh outputs in [-1, 1] onto [action_low, action_high]; 'argmax' picks the index
     of the largest output, plus action_low[0] (a Discrete space's start).
@@ -53,10 +57,10 @@ class Game:
     env_id: str
     input_size: int
     output_size: int
-    layers: tuple[int, int]
+    layers: tuple[int, ...]
     activation: str
     noise_bias: float = 0.0
-    output_noise: tuple[bool, bool, bool] = (False, False, False)
+    output_noise: tuple[bool, ...] = (False, False, False)
     time_factor: int = 0
     max_steps: int | None = None
     env_kwargs: tuple[tuple[str, object], ...] = ()
@@ -64,16 +68,15 @@ class Game:
     action_mode: str = "raw"
     action_low: tuple[float, ...] = ()
     action_high: tuple[float, ...] = ()
+    alive_bonus: float = 0.0
 
     def __post_init__(self):
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"{self.name}: activation {self.activation!r} is not one of {ACTIVATIONS}")
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"{self.name}: action_mode {self.action_mode!r} is not one of {ACTION_MODES}")
-        if len(self.layers) != 2 or self.layers[0] < 1 or self.layers[1] < 0:
-            raise ValueError(f"{self.name}: layers must be (h1 >= 1, h2 >= 0), got {self.layers}")
-        if len(self.output_noise) != 3:
-            raise ValueError(f"{self.name}: output_noise needs 3 flags, got {self.output_noise}")
+        if any(not isinstance(size, int) or size < 0 for size in self.layers):
+            raise ValueError(f"{self.name}: hidden layer sizes must be whole numbers >= 0, got {self.layers}")
         if self.input_size < 1 or self.output_size < 1:
             raise ValueError(f"{self.name}: input and output sizes must be positive")
         if self.action_mode == "scale" and not (
@@ -85,15 +88,21 @@ class Game:
     def layer_shapes(self) -> tuple[tuple[int, int], ...]:
         """(inputs, outputs) of each layer; the time input, if any, is one more input to the first."""
         first_inputs = self.input_size + (1 if self.time_factor > 0 else 0)
-        hidden = [size for size in self.layers if size > 0]
-        sizes = [first_inputs, *hidden, self.output_size]
+        sizes = [first_inputs, *self.hidden_sizes, self.output_size]
         return tuple(zip(sizes[:-1], sizes[1:]))
+
+    @property
+    def hidden_sizes(self) -> tuple[int, ...]:
+        return tuple(size for size in self.layers if size > 0)
+
+    def layer_is_noisy(self, index: int) -> bool:
+        return index < len(self.output_noise) and bool(self.output_noise[index])
 
     @property
     def param_count(self) -> int:
         """Length of the flat parameter vector: per layer weights, biases, then noise log-stds."""
         return sum(
-            inputs * outputs + outputs + (outputs if self.output_noise[index] else 0)
+            inputs * outputs + outputs + (outputs if self.layer_is_noisy(index) else 0)
             for index, (inputs, outputs) in enumerate(self.layer_shapes)
         )
 
@@ -103,7 +112,7 @@ class Game:
 
     def summary(self) -> str:
         """One line describing the network, for logs."""
-        hidden = "-".join(str(size) for size in self.layers if size > 0)
+        hidden = "-".join(str(size) for size in self.hidden_sizes) or "linear"
         noise = "".join("T" if flag else "F" for flag in self.output_noise)
         time_part = f" time/{self.time_factor}" if self.time_factor > 0 else ""
         return (
@@ -136,19 +145,19 @@ def _estool_games() -> tuple[Game, ...]:
              output_noise=fft, time_factor=1000,
              description="pybullet two-joint arm reaching a target (estool's robo_reacher network)"),
         Game("bullet_ant", "AntBulletEnv-v0", 28, 8, (64, 32), "tanh", output_noise=fft,
-             time_factor=1000, description="pybullet four-legged ant walking forward"),
+             time_factor=1000, alive_bonus=1.0, description="pybullet four-legged ant walking forward"),
         Game("bullet_ant_deterministic", "AntBulletEnv-v0", 28, 8, (32, 16), "tanh",
-             time_factor=1000, description="pybullet ant with a smaller net and no output noise"),
+             time_factor=1000, alive_bonus=1.0, description="pybullet ant with a smaller net and no output noise"),
         Game("bullet_ant_tiny", "AntBulletEnv-v0", 28, 8, (16, 0), "tanh", output_noise=fft,
-             time_factor=1000, description="pybullet ant with one 16-unit hidden layer"),
+             time_factor=1000, alive_bonus=1.0, description="pybullet ant with one 16-unit hidden layer"),
         Game("bullet_half_cheetah", "HalfCheetahBulletEnv-v0", 26, 6, (64, 32), "tanh",
-             description="pybullet half cheetah running forward"),
+             alive_bonus=1.0, description="pybullet half cheetah running forward"),
         Game("bullet_walker", "Walker2DBulletEnv-v0", 22, 6, (110, 30), "passthru",
-             output_noise=fft, time_factor=1000, description="pybullet 2D biped walker"),
+             output_noise=fft, time_factor=1000, alive_bonus=1.0, description="pybullet 2D biped walker"),
         Game("bullet_hopper", "HopperBulletEnv-v0", 15, 3, (75, 15), "passthru",
-             output_noise=fft, time_factor=1000, description="pybullet one-legged hopper"),
+             output_noise=fft, time_factor=1000, alive_bonus=1.0, description="pybullet one-legged hopper"),
         Game("bullet_humanoid", "HumanoidBulletEnv-v0", 44, 17, (220, 85), "passthru",
-             output_noise=fft, time_factor=1000, description="pybullet 3D humanoid walking"),
+             output_noise=fft, time_factor=1000, alive_bonus=2.0, description="pybullet 3D humanoid walking"),
         Game("bullet_racecar", "RacecarBulletEnv-v0", 2, 2, (20, 20), "passthru",
              time_factor=1000, max_steps=1000,
              description="pybullet racecar driving to a ball (custom env)"),
@@ -180,6 +189,19 @@ def _estool_games() -> tuple[Game, ...]:
              output_noise=ttt, time_factor=1000,
              description="hardcore walker, bigger net with evolved noise on every layer"),
     )
+
+
+# Training defaults that measured best for a game (bench/learning.py; the README's results table).
+# train.py takes each value unless the command line gives that flag; the optimizer_settings apply
+# only when the run's optimizer is the recipe's.
+TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
+    "bullet_hopper": types.MappingProxyType({
+        "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": True,
+        "optimizer_settings": types.MappingProxyType({
+            "update_rule": "clipup", "learning_rate": 0.0075, "sigma_init": 0.04, "sigma_decay": 1.0,
+            "weight_decay": 0.0}),
+    }),
+})
 
 
 def _build_registry() -> types.MappingProxyType:
@@ -291,8 +313,9 @@ def game_from_env_id(env_id: str) -> Game:
             f"only Box observations can feed a feed-forward policy; pick another env"
         )
     input_size = int(np.prod(observation_space.shape))
+    known_bonus = [game.alive_bonus for game in GAMES.values() if game.env_id == env_id]
     common = dict(name=env_id, env_id=env_id, input_size=input_size,
-                  layers=DEFAULT_HIDDEN_LAYERS)
+                  layers=DEFAULT_HIDDEN_LAYERS, alive_bonus=known_bonus[0] if known_bonus else 0.0)
     if isinstance(action_space, spaces.Discrete):
         return Game(**common, output_size=int(action_space.n), activation="passthru",
                     action_mode="argmax", action_low=(int(action_space.start),),
@@ -311,6 +334,50 @@ def game_from_env_id(env_id: str) -> Game:
         f"{env_id} has a {type(action_space).__name__} action space of shape {action_space.shape}: "
         f"only Discrete and 1-D Box actions are supported; pick another env"
     )
+
+
+def with_network(game: Game, hidden: tuple[int, ...] | None = None, activation: str | None = None) -> Game:
+    """The game played by another network: these hidden sizes (() is linear) and/or activation.
+
+    A network chosen this way has no evolved output noise: its policy is deterministic.
+    """
+    if hidden is None and activation is None:
+        return game
+    changes = {"activation": activation or game.activation}
+    if hidden is not None:
+        changes.update(layers=tuple(hidden), output_noise=(), noise_bias=0.0)
+    changed = replace(game, **changes)
+    return game if network_of(changed) == network_of(game) else changed
+
+
+def network_of(game: Game) -> dict:
+    """What decides a game's network and parameter layout: written to every file a run leaves."""
+    return {"hidden": list(game.hidden_sizes), "activation": game.activation,
+            "output_noise": [game.layer_is_noisy(index) for index in range(len(game.layer_shapes))],
+            "noise_bias": game.noise_bias, "time_factor": game.time_factor}
+
+
+def game_with_network(game: Game, network) -> Game:
+    """The game played by the network a file describes (network_of's dict); ValueError if it is not one."""
+    if not isinstance(network, dict):
+        raise ValueError("its \"network\" is not an object")
+    hidden, activation = network.get("hidden"), network.get("activation")
+    noise, noise_bias = network.get("output_noise", []), network.get("noise_bias", 0.0)
+    if not (isinstance(hidden, list) and all(isinstance(size, int) and not isinstance(size, bool) and 0 < size
+                                             < 1_000_000 for size in hidden)):
+        raise ValueError("its network's \"hidden\" is not a list of layer sizes")
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"its network's activation {activation!r} is not one of {', '.join(ACTIVATIONS)}")
+    if not (isinstance(noise, list) and all(isinstance(flag, bool) for flag in noise)):
+        raise ValueError("its network's \"output_noise\" is not a list of true/false")
+    if not (isinstance(noise_bias, (int, float)) and not isinstance(noise_bias, bool) and math.isfinite(noise_bias)):
+        raise ValueError("its network's \"noise_bias\" is not a number")
+    if network.get("time_factor", game.time_factor) != game.time_factor:
+        raise ValueError(f"its network reads the time as t/{network.get('time_factor')}, {game.name}'s as "
+                         f"t/{game.time_factor}: was it trained for another game?")
+    played = replace(game, layers=tuple(hidden), activation=activation, output_noise=tuple(noise),
+                     noise_bias=float(noise_bias))
+    return game if network_of(played) == network_of(game) else played
 
 
 def markdown_table() -> str:

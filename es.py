@@ -141,14 +141,39 @@ class SGD:
         return learning_rate * self.velocity
 
 
+class ClipUp:
+    """ClipUp (Toklu et al. 2020): momentum over the unit-length gradient, the velocity's norm
+    clipped to ``max_speed`` (twice the learning rate unless given), so one noisy generation
+    can never throw the mean far; ``step`` returns the change to add."""
+
+    def __init__(self, num_params, momentum=0.9, max_speed=None):
+        self.momentum = momentum
+        self.max_speed = None if max_speed is None else _require_real("max_speed", max_speed, low=0.0,
+                                                                      low_open=True)
+        self.velocity = np.zeros(num_params)
+
+    def step(self, gradient, learning_rate):
+        norm = float(np.linalg.norm(gradient))
+        if norm > 0:
+            self.velocity = self.momentum * self.velocity + (learning_rate / norm) * gradient
+        max_speed = 2.0 * learning_rate if self.max_speed is None else self.max_speed
+        speed = float(np.linalg.norm(self.velocity))
+        if speed > max_speed:
+            self.velocity = self.velocity * (max_speed / speed)
+        return self.velocity
+
+
+UPDATE_RULES = {"adam": Adam, "sgd": SGD, "clipup": ClipUp}
+
+
 def _make_step_rule(rule, num_params):
-    """'adam' (estool's betas), 'sgd' (momentum 0.9), or an object with ``step(gradient, lr)``."""
-    if rule == "adam":
-        return Adam(num_params)
-    if rule == "sgd":
-        return SGD(num_params)
+    """A name of UPDATE_RULES (Adam with estool's betas, SGD and ClipUp with momentum 0.9), or an
+    object with ``step(gradient, lr)``."""
+    if isinstance(rule, str) and rule in UPDATE_RULES:
+        return UPDATE_RULES[rule](num_params)
     if isinstance(rule, str) or not callable(getattr(rule, "step", None)):
-        raise ValueError(f"update_rule must be 'adam', 'sgd' or an Adam/SGD instance, got {rule!r}")
+        raise ValueError(f"update_rule must be one of {', '.join(UPDATE_RULES)} or a step rule instance, "
+                         f"got {rule!r}")
     return copy.deepcopy(rule)
 
 

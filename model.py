@@ -76,6 +76,74 @@ OUTPUT_ACTIVATIONS = types.MappingProxyType({
 })
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class ObservationNormalization:
+    """What the policy sees of an observation: (obs - mean) / std, per value.
+
+    The one place an observation is transformed before the policy; train.py fixes it for a
+    generation from the statistics of every training episode before, and files keep it beside
+    the parameters it was used with.
+    """
+    mean: np.ndarray
+    std: np.ndarray
+
+    def apply(self, observation: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        result = np.subtract(observation, self.mean, out=out)
+        return np.divide(result, self.std, out=result)
+
+    def to_json(self) -> dict:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @classmethod
+    def from_json(cls, value, input_size: int, source: str) -> ObservationNormalization:
+        """From a file's "observation_normalization" block; ParamFileError if it is not one."""
+        try:
+            mean = np.array(value["mean"], dtype=np.float64)
+            std = np.array(value["std"], dtype=np.float64)
+        except (TypeError, KeyError, ValueError, OverflowError):
+            raise ParamFileError(f"{source}: observation_normalization must hold \"mean\" and \"std\" "
+                                 f"lists of numbers") from None
+        if mean.shape != (input_size,) or std.shape != (input_size,):
+            raise ParamFileError(f"{source}: observation_normalization needs {input_size} means and stds, "
+                                 f"has {mean.size} and {std.size}")
+        if not (np.isfinite(mean).all() and np.isfinite(std).all() and (std > 0).all()):
+            raise ParamFileError(f"{source}: observation_normalization holds NaN, infinite or non-positive stds")
+        return cls(mean, std)
+
+
+class ObservationStats:
+    """Count, sum and sum of squares of observations, per value: merged by adding, in a fixed order.
+
+    Workers gather one per training job; the master adds them up by candidate index, so the
+    statistics (and with them the whole run) are the same whatever the layout.
+    """
+
+    MIN_VARIANCE = 1e-2  # a value that barely varies is scaled by at most 10, as OpenAI's and EvoTorch's do
+
+    def __init__(self, size: int):
+        self.count = 0
+        self.total = np.zeros(size)
+        self.total_squares = np.zeros(size)
+
+    def add_episode(self, observations: np.ndarray) -> None:
+        self.count += observations.shape[0]
+        self.total += observations.sum(axis=0)
+        self.total_squares += np.einsum("ij,ij->j", observations, observations)
+
+    def add(self, other: ObservationStats) -> None:
+        self.count += other.count
+        self.total += other.total
+        self.total_squares += other.total_squares
+
+    def normalization(self) -> ObservationNormalization | None:
+        """The normalization these statistics call for; None before any observation."""
+        if self.count == 0:
+            return None
+        mean = self.total / self.count
+        variance = np.maximum(self.total_squares / self.count - mean * mean, self.MIN_VARIANCE)
+        return ObservationNormalization(mean, np.sqrt(variance))
+
+
 class Model:
     """A feed-forward policy for one game; set its parameters, then ask it for actions."""
 
@@ -92,13 +160,21 @@ class Model:
             for index in range(len(self.layer_shapes))
         ]
         # Layer i's noise flag is output_noise[i], estool's indexing (see config.Game).
-        self.noisy_layers = [bool(game.output_noise[index]) for index in range(len(self.layer_shapes))]
+        self.noisy_layers = [game.layer_is_noisy(index) for index in range(len(self.layer_shapes))]
         self.is_stochastic = any(self.noisy_layers) or game.activation == "softmax"
         # Input row reused every step: observation, then the time input.
         self._input = np.zeros(self.layer_shapes[0][0])
         self._action_low = np.asarray(game.action_low, dtype=np.float64)
         self._action_span = np.asarray(game.action_high, dtype=np.float64) - self._action_low
+        self.observation_normalization = None
         self.set_model_params(np.zeros(self.param_count))
+
+    def set_observation_normalization(self, normalization: ObservationNormalization | None) -> None:
+        """Feed the policy (obs - mean) / std from now on; None feeds the raw observation."""
+        if normalization is not None and normalization.mean.size != self.game.input_size:
+            raise ValueError(f"{self.game.name} has {self.game.input_size} observation values, "
+                             f"the normalization {normalization.mean.size}")
+        self.observation_normalization = normalization
 
     def set_model_params(self, params: np.ndarray) -> None:
         """Load a flat parameter vector in estool's layout."""
@@ -139,6 +215,8 @@ class Model:
         """
         obs_batch = np.asarray(obs_batch, dtype=np.float64)
         rows = obs_batch.reshape(obs_batch.shape[0], -1)
+        if self.observation_normalization is not None and rows.shape[1] == self.game.input_size:
+            rows = self.observation_normalization.apply(rows)
         if self.has_time_input:
             time_column = np.broadcast_to(np.asarray(t, dtype=np.float64) / self.time_factor,
                                           (rows.shape[0],))
@@ -156,15 +234,16 @@ class Model:
                    deterministic: bool = False):
         """The action for env.step at step t; deterministic=True drops noise and sampling."""
         row = self._input
+        observation = row[:-1] if self.has_time_input else row
         try:
-            if self.has_time_input:
-                row[:-1] = np.ravel(obs)
-                row[-1] = t / self.time_factor
-            else:
-                row[:] = np.ravel(obs)
+            observation[:] = np.ravel(obs)
         except ValueError:
             self._check_input_width(np.size(obs) + (1 if self.has_time_input else 0))
             raise
+        if self.observation_normalization is not None:
+            self.observation_normalization.apply(observation, out=observation)
+        if self.has_time_input:
+            row[-1] = t / self.time_factor
         h = row
         for weights, bias, noise_std, activation in self.layers:
             h = h @ weights + bias
@@ -261,7 +340,8 @@ def policy_noise_rng(seed: int, episode: int) -> np.random.Generator:
 
 
 def simulate(model: Model, env, num_episode: int = 1, seed: int = 0, train_mode: bool = True,
-             max_len: int = -1, frame_callback: Callable[[], None] | None = None
+             max_len: int = -1, frame_callback: Callable[[], None] | None = None,
+             reward_offset: float = 0.0, observation_stats: ObservationStats | None = None
              ) -> tuple[list[float], list[int]]:
     """Run episodes; return each one's total reward and step count.
 
@@ -269,6 +349,8 @@ def simulate(model: Model, env, num_episode: int = 1, seed: int = 0, train_mode:
     policy_noise_rng(seed, i). train_mode=True samples the policy's noise (estool's training);
     False plays the mean action. max_len > 0 caps an episode's steps. frame_callback, if given,
     is called after every reset and step (to render or record).
+    reward_offset is subtracted from every step's reward (training without the alive bonus);
+    observation_stats, if given, gathers every observation the policy was shown.
     """
     rewards, steps = [], []
     for episode in range(num_episode):
@@ -278,23 +360,45 @@ def simulate(model: Model, env, num_episode: int = 1, seed: int = 0, train_mode:
         _check_finite(obs, 0.0, env, episode, env_seed, 0)
         if frame_callback is not None:
             frame_callback()
+        seen = _ObservationBuffer(model.game.input_size) if observation_stats is not None else None
         total_reward = 0.0
         t = 0
         while True:
+            if seen is not None:
+                seen.append(obs)
             action = model.get_action(obs, t, rng, deterministic=not train_mode)
             obs, reward, terminated, truncated, _ = env.step(action)
             t += 1
             reward = float(reward)
             if not (math.isfinite(reward) and np.isfinite(obs).all()):
                 _check_finite(obs, reward, env, episode, env_seed, t)
-            total_reward += reward
+            total_reward += reward - reward_offset
             if frame_callback is not None:
                 frame_callback()
             if terminated or truncated or t == max_len:
                 break
+        if seen is not None:
+            observation_stats.add_episode(seen.rows())
         rewards.append(total_reward)
         steps.append(t)
     return rewards, steps
+
+
+class _ObservationBuffer:
+    """An episode's observations as rows of one array that doubles when full."""
+
+    def __init__(self, size: int):
+        self._rows = np.empty((256, size))
+        self._count = 0
+
+    def append(self, observation) -> None:
+        if self._count == self._rows.shape[0]:
+            self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
+        self._rows[self._count] = np.ravel(observation)
+        self._count += 1
+
+    def rows(self) -> np.ndarray:
+        return self._rows[:self._count]
 
 
 def _check_finite(obs, reward: float, env, episode: int, env_seed: int, step: int) -> None:
@@ -311,9 +415,31 @@ def _check_finite(obs, reward: float, env, episode: int, env_seed: int, step: in
         )
 
 
+@dataclasses.dataclass
+class ParamFile:
+    """A parameter file's contents: the parameters, the network they are for (the game's own unless
+    the file names another), the observation normalization they were evaluated with, the rest."""
+    params: np.ndarray
+    game: Game
+    observation_normalization: ObservationNormalization | None
+    info: dict
+
+    def policy(self) -> Model:
+        policy = make_model(self.game)
+        policy.set_model_params(self.params)
+        policy.set_observation_normalization(self.observation_normalization)
+        return policy
+
+
 def load_params(path: str, game: Game) -> tuple[np.ndarray, dict]:
     """Parameters from our JSON files ({"params": [...], ...}) or estool's ([params, score] or
     [params...]); info holds the file's other fields (estool's score as "score")."""
+    loaded = load_param_file(path, game)
+    return loaded.params, loaded.info
+
+
+def load_param_file(path: str, game: Game) -> ParamFile:
+    """A parameter file of ours or estool's, checked against `game` (or the network the file names)."""
     try:
         with open(path, encoding="utf-8") as file:
             content = json.load(file)
@@ -349,6 +475,11 @@ def load_params(path: str, game: Game) -> tuple[np.ndarray, dict]:
         params = np.array(raw, dtype=np.float64)
     except OverflowError:
         raise ParamFileError(f"{path} holds an integer too large for a float parameter") from None
+    if "network" in info:
+        try:
+            game = config.game_with_network(game, info["network"])
+        except ValueError as error:
+            raise ParamFileError(f"{path}: {error}") from None
     if params.size != game.param_count:
         raise ParamFileError(
             f"{path} has {params.size} parameters but {game.name}'s network needs "
@@ -356,7 +487,10 @@ def load_params(path: str, game: Game) -> tuple[np.ndarray, dict]:
         )
     if not np.isfinite(params).all():
         raise ParamFileError(f"{path} contains NaN or infinite parameters; it cannot be replayed")
-    return params, info
+    normalization = None
+    if info.get("observation_normalization") is not None:
+        normalization = ObservationNormalization.from_json(info["observation_normalization"], game.input_size, path)
+    return ParamFile(params, game, normalization, info)
 
 
 def trained_game_name(info: dict):
@@ -491,16 +625,15 @@ def main(argv=None) -> int:
     try:
         _validate(args)
         game = get_game(args.game)
-        params, info = load_params(args.file, game)
+        loaded = load_param_file(args.file, game)
     except (UsageError, UnknownGameError, ParamFileError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    written_for = trained_game_name(info)
+    written_for = trained_game_name(loaded.info)
     if written_for not in (None, game.name):
         print(f"note: {args.file} was trained on {written_for!r}, replayed here on {game.name!r}", file=sys.stderr)
 
-    model = make_model(game)
-    model.set_model_params(params)
+    model = loaded.policy()
     render_mode = "human" if args.render else "rgb_array" if args.record else None
     env = make_env(game, render_mode=render_mode)
     fps = float(env.metadata.get("render_fps") or DEFAULT_RECORD_FPS)

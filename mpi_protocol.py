@@ -73,6 +73,7 @@ class Result:
     steps: int
     rollout_s: float
     setup_s: float  # from receiving the last Conclude to starting this job (replica update, waiting); else 0
+    observation_stats: Any = None  # model.ObservationStats of a training job's episodes, when normalising
 
 
 @dataclass
@@ -82,6 +83,7 @@ class Conclude:
     fitness: np.ndarray
     eval_score: Optional[float]
     episode_cap: int
+    observation_stats: Any = None  # the generation's statistics, summed by candidate: O(observation size)
 
 
 @dataclass

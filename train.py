@@ -89,6 +89,19 @@ class Settings:
         "help": "per-generation sigma decay (openes, pepg, ga); optimizer default if unset"})
     weight_decay: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "L2 pull toward zero on the fitness; optimizer default if unset"})
+    hidden: Optional[str] = dataclasses.field(default=None, metadata={
+        "type": "hidden_layers", "metavar": "SIZES",
+        "help": "hidden layer sizes, e.g. 64,32; 0 is a linear policy; the game's own network if unset"})
+    activation: Optional[str] = dataclasses.field(default=None, metadata={
+        "choices": config.ACTIVATIONS, "help": "the network's activation, named as in config.py; the game's if unset"})
+    obs_norm: bool = dataclasses.field(default=False, metadata={
+        "help": "feed the policy observations normalised by the running mean and std of all training episodes"})
+    remove_alive_bonus: bool = dataclasses.field(default=False, metadata={
+        "help": "train without the per-step alive bonus of pybullet's walkers (evaluations keep the env's reward)"})
+    update_rule: Optional[str] = dataclasses.field(default=None, metadata={
+        "choices": tuple(es.UPDATE_RULES), "help": "how pepg and openes move the mean: adam (default), sgd, clipup"})
+    learning_rate: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "step size of the mean for pepg and openes (clipup's max speed is twice it); optimizer default if unset"})
     cma_diagonal: bool = dataclasses.field(default=False, metadata={
         "help": "separable (diagonal) CMA-ES at any size: learns faster, costs O(n); automatic above 1000 parameters"})
     common_seeds: bool = dataclasses.field(default=False, metadata={
@@ -97,6 +110,8 @@ class Settings:
         "choices": ("mean", "min"), "help": "how a candidate's episode rewards make one fitness"})
     generations: Optional[int] = dataclasses.field(default=None, metadata={
         "help": "stop after this many generations in all (a resumed run counts those it has)"})
+    steps: Optional[int] = dataclasses.field(default=None, metadata={
+        "help": "stop after this many training env steps in all (evaluations not counted; a resumed run counts its own)"})
     target: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "stop when an evaluation of the mean reaches this score"})
     time_limit: Optional[float] = dataclasses.field(default=None, metadata={
@@ -115,7 +130,39 @@ class Settings:
 
     @property
     def run_name(self):
-        return run_files.run_name(self.game, self.optimizer, self.num_episode, self.popsize)
+        return run_files.run_name(self.game + network_tag(self), self.optimizer, self.num_episode, self.popsize)
+
+
+def network_tag(settings):
+    """'' for the game's own network, else '-h64-32', '-h0' (linear), '-h0-relu': keeps runs of other networks apart."""
+    tag = "" if settings.hidden is None else "-h" + settings.hidden.replace(",", "-")
+    return tag + ("" if settings.activation is None else "-" + settings.activation)
+
+
+def hidden_layers(text):
+    """`--hidden 64,32` -> '64,32'; `--hidden 0` -> '0' (a linear policy)."""
+    sizes = layer_sizes(text)
+    if sizes is None:
+        raise argparse.ArgumentTypeError("expected layer sizes such as 64,32 or 0 for a linear policy, got %r" % text)
+    return ",".join(map(str, sizes)) or "0"
+
+
+def layer_sizes(hidden):
+    """The hidden sizes a --hidden value names, () for '0'; None if it names none."""
+    try:
+        sizes = tuple(int(part) for part in hidden.split(","))
+    except ValueError:
+        return None
+    if sizes == (0,):
+        return ()
+    return sizes if all(0 < size <= 100_000 for size in sizes) and len(sizes) <= 16 else None
+
+
+def game_of(settings):
+    """The game a run trains: the named game, played by the network its settings choose."""
+    game = config.get_game(settings.game)
+    hidden = None if settings.hidden is None else layer_sizes(settings.hidden)
+    return config.with_network(game, hidden, settings.activation)
 
 
 # What a resume takes from its own command line; everything else comes from the checkpoint.
@@ -153,12 +200,26 @@ def build_parser():
             parser.add_argument(*flags, dest=field.name, type=switch, nargs="?", const=True, default=field.default,
                                 metavar="0|1", **meta)
         else:
-            parser.add_argument(*flags, dest=field.name, type=value_type(field), default=field.default, **meta)
+            parse = globals()[meta.pop("type")] if "type" in meta else value_type(field)
+            parser.add_argument(*flags, dest=field.name, type=parse, default=field.default, **meta)
     return parser
 
 
 def parse_settings(argv):
-    return Settings(**vars(build_parser().parse_args(argv)))
+    return with_recipe(Settings(**vars(build_parser().parse_args(argv))), settings_given(argv))
+
+
+def with_recipe(settings, names_given):
+    """`settings` with the game's measured training recipe (config.TRAINING_RECIPES) wherever the
+    command line gave no value; the recipe's optimizer settings only when its optimizer is the run's."""
+    recipe = config.TRAINING_RECIPES.get(settings.game)
+    if recipe is None:
+        return settings
+    chosen = {name: value for name, value in recipe.items() if name != "optimizer_settings"}
+    optimizer = settings.optimizer if "optimizer" in names_given else chosen.get("optimizer", settings.optimizer)
+    if optimizer == chosen.get("optimizer"):
+        chosen.update(recipe.get("optimizer_settings", {}))
+    return dataclasses.replace(settings, **{name: value for name, value in chosen.items() if name not in names_given})
 
 
 def settings_given(argv):
@@ -172,6 +233,13 @@ def settings_given(argv):
 def check_settings(settings):
     """Catch nonsense before any rank starts; returns the game. Raises UsageError."""
     positive = ("num_worker", "num_worker_trial", "num_episode", "eval_steps", "eval_episodes")
+    if settings.steps is not None and settings.steps < 1:
+        raise UsageError("--steps must be at least 1 environment step, got %d" % settings.steps)
+    if settings.learning_rate is not None and not (0 < settings.learning_rate < math.inf):
+        raise UsageError("--learning_rate must be a positive number, got %s" % settings.learning_rate)
+    for name in ("update_rule", "learning_rate"):
+        if getattr(settings, name) is not None and settings.optimizer not in ("pepg", "openes"):
+            raise UsageError("--%s applies to -o pepg and -o openes only, which follow a gradient" % name)
     for name in positive:
         if getattr(settings, name) < 1:
             raise UsageError("--%s must be at least 1, got %d" % (name, getattr(settings, name)))
@@ -203,9 +271,12 @@ def check_settings(settings):
     if settings.resume and settings.fresh:
         raise UsageError("--resume and --fresh contradict each other: pick one")
     try:
-        game = config.get_game(settings.game)
+        game = game_of(settings)
     except config.UnknownGameError as error:
         raise UsageError(str(error)) from None
+    if settings.remove_alive_bonus and game.alive_bonus == 0:
+        raise UsageError("%s pays no alive bonus (config.py knows one for pybullet's walkers only): drop "
+                         "--remove_alive_bonus" % settings.game)
     try:
         os.makedirs(settings.log_dir, exist_ok=True)
     except OSError as error:
@@ -260,6 +331,13 @@ def check_resumable(checkpoint, game):
                          % (checkpoint, saved_params, game.name, game.param_count))
 
 
+def model_module():
+    """model.py, imported on first use: it loads gymnasium and pybullet, which the launcher never needs."""
+    with config.silenced_stdout(descriptors=(2,)):  # pybullet's build-time banner
+        import model
+    return model
+
+
 def episode_job_seed(run_seed, stream, generation, index):
     """The seed of one job's episodes, from the run seed and the job's place in the run only."""
     words = np.random.SeedSequence([run_seed, stream, generation, index]).generate_state(2)
@@ -276,24 +354,34 @@ def arrays_digest(*arrays):
 class Evolution:
     """The part of a run that every rank holds identically and advances in lockstep."""
 
-    def __init__(self, optimizer):
+    def __init__(self, optimizer, observation_size=None):
         self.optimizer = optimizer
         self.generation = 0  # generations completed
         self.best_eval_score = None
         self.best_eval_params = None
         self.best_eval_generation = None
+        self.best_eval_normalization = None
         self.episode_cap = -1
+        # Statistics of every training observation so far (None: observations reach the policy raw).
+        self.observation_stats = None if observation_size is None else model_module().ObservationStats(observation_size)
         self._solutions = None
         self._state_digest = None
+        self._normalization = None
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        state["_solutions"] = state["_state_digest"] = None  # a checkpoint is taken between generations
+        state["_solutions"] = state["_state_digest"] = state["_normalization"] = None  # taken between generations
         return state
 
     def __setstate__(self, state):
         self.__init__(state["optimizer"])  # attributes added since the checkpoint start at their defaults
         self.__dict__.update(state)
+
+    def observation_normalization(self):
+        """What every rank feeds the policy this generation (fixed until conclude); None: raw observations."""
+        if self._normalization is None and self.observation_stats is not None:
+            self._normalization = self.observation_stats.normalization()
+        return self._normalization
 
     def candidates(self):
         """This generation's population, asked of the optimizer once."""
@@ -307,13 +395,19 @@ class Evolution:
     def state_digest(self):
         """A digest of everything a job of this generation is built from: the candidates and the mean."""
         if self._state_digest is None:
-            self._state_digest = arrays_digest(self.candidates(), self.optimizer.current_param())
+            normalization = self.observation_normalization()
+            extra = () if normalization is None else (normalization.mean, normalization.std)
+            self._state_digest = arrays_digest(self.candidates(), self.optimizer.current_param(), *extra)
         return self._state_digest
 
-    def conclude(self, fitness, eval_score, episode_cap, retrain):
-        """Apply the generation's results; the same inputs give the same state on every rank."""
+    def conclude(self, fitness, eval_score, episode_cap, retrain, observation_stats=None):
+        """Apply the generation's results; the same inputs give the same state on every rank.
+
+        `observation_stats` are the generation's, summed by candidate; they take effect next generation.
+        """
         self.candidates()
         evaluated_mean = np.array(self.optimizer.current_param(), dtype=np.float64)
+        evaluated_normalization = self.observation_normalization()
         with warnings.catch_warnings():  # the master reports bad rewards once (summarise), not every rank
             warnings.filterwarnings("ignore", message=".*fitness values are NaN or infinite", category=RuntimeWarning)
             self.optimizer.tell(np.asarray(fitness, dtype=np.float64))
@@ -323,11 +417,14 @@ class Evolution:
                 self.best_eval_score = eval_score
                 self.best_eval_params = evaluated_mean
                 self.best_eval_generation = self.generation
+                self.best_eval_normalization = evaluated_normalization
             elif retrain and self.best_eval_params is not None:
                 self.optimizer.set_mu(self.best_eval_params)
+        if observation_stats is not None and self.observation_stats is not None:
+            self.observation_stats.add(observation_stats)
         self.episode_cap = episode_cap
         self.generation += 1
-        self._solutions = self._state_digest = None
+        self._solutions = self._state_digest = self._normalization = None
 
 
 def new_evolution(settings, game):
@@ -341,9 +438,13 @@ def new_evolution(settings, game):
         options["antithetic"] = settings.antithetic
     if settings.cma_diagonal:
         options["diagonal"] = True
+    if settings.update_rule is not None:
+        options["update_rule"] = settings.update_rule
+    if settings.learning_rate is not None:
+        options["learning_rate"] = options["learning_rate_limit"] = settings.learning_rate
     optimizer = es.make_optimizer(settings.optimizer, num_params, settings.popsize,
                                   sigma_init=settings.sigma_init, seed=settings.seed_start, **options)
-    return Evolution(optimizer)
+    return Evolution(optimizer, game.input_size if settings.obs_norm else None)
 
 
 # --------------------------------------------------------------------------- master
@@ -465,7 +566,9 @@ class JobDispatcher:
 class GenerationSummary:
     generation: int
     fitness: np.ndarray
-    steps: int
+    steps: int  # training and evaluation
+    train_steps: int
+    train_steps_total: int  # over the whole run, resumes included
     episode_cap: int
     eval_rewards: Optional[np.ndarray]
     eval_score: Optional[float]
@@ -476,18 +579,34 @@ class GenerationSummary:
     num_workers: int
 
 
+@dataclasses.dataclass
+class GenerationResults:
+    """What a generation's results add up to, every part in candidate (or episode) order."""
+    fitness: np.ndarray
+    train_steps: int
+    eval_steps: int
+    episode_cap: int
+    eval_rewards: Optional[np.ndarray]
+    observation_stats: object  # model.ObservationStats, or None when observations are not normalised
+
+
 def summarise(settings, results):
-    """Fitness per candidate and the evaluation from a generation's results."""
+    """Fitness per candidate, the evaluation and the observation statistics from a generation's results."""
     fitness = np.empty(settings.popsize)
-    train_steps = np.zeros(settings.popsize)
+    train_steps = np.zeros(settings.popsize, dtype=np.int64)
     eval_rewards = {}  # by episode, so the score does not depend on the order results arrived in
+    stats_by_candidate = {}
+    eval_steps = 0
     for result in results:
         if result.evaluation:
             eval_rewards[result.index] = result.episode_rewards[0]
+            eval_steps += result.steps
             continue
         rewards = result.episode_rewards
         fitness[result.index] = np.min(rewards) if settings.batch_mode == "min" else np.mean(rewards)
         train_steps[result.index] = result.steps
+        if result.observation_stats is not None:
+            stats_by_candidate[result.index] = result.observation_stats
     if not np.isfinite(fitness).any():
         print("warning: every candidate of this generation gave non-finite rewards; the distribution is left as "
               "it was", file=sys.stderr, flush=True)
@@ -496,9 +615,15 @@ def summarise(settings, results):
               % np.count_nonzero(~np.isfinite(fitness)), file=sys.stderr, flush=True)
     mean_episode_steps = train_steps.sum() / (settings.popsize * settings.num_episode)
     episode_cap = 2 * int(mean_episode_steps + 1.0) if settings.cap_time else -1
-    total_steps = int(sum(result.steps for result in results))
-    return fitness, total_steps, episode_cap, (np.array([eval_rewards[index] for index in sorted(eval_rewards)])
-                                               if eval_rewards else None)
+    observation_stats = None
+    for index in sorted(stats_by_candidate):  # a fixed order, so the sums are the same for every layout
+        if observation_stats is None:
+            observation_stats = type(stats_by_candidate[index])(stats_by_candidate[index].total.size)
+        observation_stats.add(stats_by_candidate[index])
+    return GenerationResults(
+        fitness, int(train_steps.sum()), int(eval_steps), episode_cap,
+        np.array([eval_rewards[index] for index in sorted(eval_rewards)]) if eval_rewards else None,
+        observation_stats)
 
 
 def package_versions():
@@ -517,7 +642,7 @@ class RunRecord:
 
     HISTORY_COLUMNS = ("generation", "elapsed_s", "fitness_mean", "fitness_min", "fitness_max", "fitness_std",
                        "sigma", "steps", "steps_per_s", "episode_cap", "eval_score", "best_eval_score",
-                       "duration_s", "optimizer_s", "sync_s", "worker_busy")
+                       "duration_s", "optimizer_s", "sync_s", "worker_busy", "train_steps", "train_steps_total")
     EVALUATION_COLUMNS = ("generation", "elapsed_s", "eval_score", "eval_std", "eval_min", "eval_max",
                           "episodes", "best_eval_score", "best_eval_generation")
 
@@ -528,6 +653,7 @@ class RunRecord:
         self.history_rows = []
         self.evaluation_rows = []
         self.elapsed_before_s = 0.0
+        self.train_steps_total = 0
         self.versions = package_versions()
 
     def describe(self, evolution):
@@ -554,26 +680,34 @@ class RunRecord:
             float(np.max(finite)), float(np.std(finite)), float(evolution.optimizer.rms_stdev()),
             summary.steps, summary.steps / max(summary.duration_s, 1e-9), summary.episode_cap,
             eval_score, evolution.best_eval_score, summary.duration_s, summary.optimizer_s, summary.sync_s,
-            summary.rollout_s / (summary.num_workers * max(summary.duration_s, 1e-9))])
+            summary.rollout_s / (summary.num_workers * max(summary.duration_s, 1e-9)),
+            summary.train_steps, summary.train_steps_total])
 
     def save(self, evolution, evolution_pickle, elapsed_s):
         """Checkpoint first: it alone restores a run, and every JSON can be rebuilt from it."""
         run_files.write_checkpoint(self.paths["checkpoint"], {
             "settings": dataclasses.asdict(self.settings), "evolution": evolution_pickle, "history_rows": self.history_rows,
-            "evaluation_rows": self.evaluation_rows, "elapsed_s": elapsed_s})
+            "evaluation_rows": self.evaluation_rows, "elapsed_s": elapsed_s, "train_steps_total": self.train_steps_total})
         meta = self.describe(evolution)
+        network = config.network_of(self.game)
         run_files.write_json(self.paths["current"], {
             "meta": meta, "params": evolution.optimizer.current_param(), "generation": evolution.generation,
+            "network": network, "observation_normalization": normalization_json(evolution.observation_normalization()),
             "note": "params is the distribution mean after generation %d" % (evolution.generation - 1)})
         if evolution.best_eval_params is not None:
             run_files.write_json(self.paths["best"], {
                 "meta": meta, "params": evolution.best_eval_params, "score": evolution.best_eval_score,
-                "generation": evolution.best_eval_generation,
+                "generation": evolution.best_eval_generation, "network": network,
+                "observation_normalization": normalization_json(evolution.best_eval_normalization),
                 "note": "params is the mean evaluated best over %d fresh episodes" % self.settings.eval_episodes})
         run_files.write_json(self.paths["history"], {
             "meta": meta, "columns": self.HISTORY_COLUMNS, "rows": self.history_rows})
         run_files.write_json(self.paths["evaluations"], {
             "meta": meta, "columns": self.EVALUATION_COLUMNS, "rows": self.evaluation_rows})
+
+
+def normalization_json(normalization):
+    return None if normalization is None else normalization.to_json()
 
 
 def format_duration(seconds):
@@ -603,11 +737,13 @@ def progress_line(settings, record, evolution, recent_durations_s, invocation_el
     return line
 
 
-def stop_reason(settings, evolution, last_eval_score, invocation_elapsed_s):
+def stop_reason(settings, evolution, last_eval_score, invocation_elapsed_s, train_steps_total):
     if settings.target is not None and last_eval_score is not None and last_eval_score >= settings.target:
         return "evaluation %.2f reached the target %.2f" % (last_eval_score, settings.target)
     if settings.generations is not None and evolution.generation >= settings.generations:
         return "completed %d generations" % evolution.generation
+    if settings.steps is not None and train_steps_total >= settings.steps:
+        return "%d training steps taken (--steps %d)" % (train_steps_total, settings.steps)
     if settings.time_limit is not None and invocation_elapsed_s >= settings.time_limit:
         return "time limit of %ss reached" % settings.time_limit
     return None
@@ -631,6 +767,7 @@ def run_master(channel, settings, game, names_given=frozenset()):
         record.history_rows = saved["history_rows"]
         record.evaluation_rows = saved["evaluation_rows"]
         record.elapsed_before_s = saved["elapsed_s"]
+        record.train_steps_total = saved.get("train_steps_total", 0)
         print("resuming %s after generation %d" % (settings.run_name, evolution.generation - 1), flush=True)
     else:
         evolution = new_evolution(settings, game)
@@ -651,7 +788,7 @@ def run_master(channel, settings, game, names_given=frozenset()):
     recent_durations_s = collections.deque(maxlen=10)
     pending_summary = None
     previous_conclude_s = 0.0
-    reason = stop_reason(settings, evolution, None, 0.0)
+    reason = stop_reason(settings, evolution, None, 0.0, record.train_steps_total)
     while reason is None:
         generation_started_at = time.monotonic()
         # The state between generations, before this generation's ask: the checkpoint of the
@@ -670,9 +807,11 @@ def run_master(channel, settings, game, names_given=frozenset()):
             reason = "interrupted by signal %d" % interrupted[0]
             break
         results_done_at = time.monotonic()
-        fitness, steps, episode_cap, eval_rewards = summarise(settings, results)
+        outcome = summarise(settings, results)
+        fitness, episode_cap, eval_rewards = outcome.fitness, outcome.episode_cap, outcome.eval_rewards
         eval_score = float(np.mean(eval_rewards)) if eval_rewards is not None else None
-        conclude = mpi_protocol.Conclude(evolution.generation, fitness, eval_score, episode_cap)
+        conclude = mpi_protocol.Conclude(evolution.generation, fitness, eval_score, episode_cap,
+                                         outcome.observation_stats)
         for rank in worker_ranks:
             channel.send(conclude, rank)
         # The generation's synchronisation: the master until the Conclude left, then each worker
@@ -681,15 +820,17 @@ def run_master(channel, settings, game, names_given=frozenset()):
         previous_conclude_s = time.monotonic() - results_done_at
         generation = evolution.generation
         optimizer_started_at = time.monotonic()
-        evolution.conclude(fitness, eval_score, episode_cap, settings.retrain)
+        evolution.conclude(fitness, eval_score, episode_cap, settings.retrain, outcome.observation_stats)
+        record.train_steps_total += outcome.train_steps
         finished_at = time.monotonic()
         duration_s = finished_at - generation_started_at
         recent_durations_s.append(duration_s)
         pending_summary = GenerationSummary(
-            generation, fitness, steps, episode_cap, eval_rewards, eval_score, duration_s,
+            generation, fitness, outcome.train_steps + outcome.eval_steps, outcome.train_steps,
+            record.train_steps_total, episode_cap, eval_rewards, eval_score, duration_s,
             rollout_s=sum(result.rollout_s for result in results),
             optimizer_s=finished_at - optimizer_started_at + ask_s, sync_s=sync_s, num_workers=len(worker_ranks))
-        reason = stop_reason(settings, evolution, eval_score, time.monotonic() - started_at)
+        reason = stop_reason(settings, evolution, eval_score, time.monotonic() - started_at, record.train_steps_total)
     if dispatcher.resyncs:
         print("resynchronised a worker's optimizer replica %d time(s): its numpy/BLAS results differ from rank 0's"
               % dispatcher.resyncs, flush=True)
@@ -734,7 +875,7 @@ def run_worker(channel):
     with config.silenced_stdout(descriptors=(2,)):  # pybullet's build-time banner, once per rank
         import model
 
-        game = config.get_game(settings.game)
+        game = game_of(settings)
         policy = model.make_model(game)
         env = model.make_env(game)
     channel.send(mpi_protocol.Ready(), mpi_protocol.MASTER_RANK)
@@ -757,7 +898,8 @@ def run_worker(channel):
         message = inbox.popleft()
         if isinstance(message, mpi_protocol.Conclude):
             concluded_at = time.perf_counter()
-            evolution.conclude(message.fitness, message.eval_score, message.episode_cap, settings.retrain)
+            evolution.conclude(message.fitness, message.eval_score, message.episode_cap, settings.retrain,
+                               message.observation_stats)
             continue
         if evolution.state_digest() != message.state_digest:
             resynchronised = resynchronise(channel, message, inbox)
@@ -766,7 +908,7 @@ def run_worker(channel):
             evolution = resynchronised
         setup_s = 0.0 if concluded_at is None else time.perf_counter() - concluded_at
         concluded_at = None
-        result = run_job(channel.rank, settings, evolution, policy, env, message, setup_s)
+        result = run_job(channel.rank, settings, game, evolution, policy, env, message, setup_s)
         channel.send(result, mpi_protocol.MASTER_RANK)
     env.close()
     channel.send(mpi_protocol.Stop("stopped"), mpi_protocol.MASTER_RANK)
@@ -792,22 +934,29 @@ def resynchronise(channel, job, inbox):
     return evolution
 
 
-def run_job(rank, settings, evolution, policy, env, job, setup_s):
+def run_job(rank, settings, game, evolution, policy, env, job, setup_s):
+    """One job's episodes. Training episodes gather observation statistics and, with
+    --remove_alive_bonus, score without the alive bonus; evaluations score the env's own reward."""
     import model
 
     started_at = time.perf_counter()
+    training = not job.evaluation
+    observation_stats = model.ObservationStats(game.input_size) if training and settings.obs_norm else None
     try:
         policy.set_model_params(evolution.params_for(job))
+        policy.set_observation_normalization(evolution.observation_normalization())
         rewards, steps = model.simulate(policy, env, num_episode=job.num_episode, seed=job.seed,
-                                        train_mode=not job.evaluation, max_len=job.max_len)
+                                        train_mode=training, max_len=job.max_len,
+                                        reward_offset=game.alive_bonus if training and settings.remove_alive_bonus
+                                        else 0.0, observation_stats=observation_stats)
     except model.NonFiniteError:
         # A candidate that drives the physics to NaN is a bad candidate, not a broken run: it ranks last.
-        rewards, steps = [math.nan] * job.num_episode, [0]
+        rewards, steps, observation_stats = [math.nan] * job.num_episode, [0], None
     except Exception as error:
         raise RolloutError("rank %d failed in %s: %s: %s"
                            % (rank, describe_job(settings.game, job), type(error).__name__, error)) from error
     return mpi_protocol.Result(job.generation, job.index, job.evaluation, np.asarray(rewards, dtype=np.float64),
-                               int(np.sum(steps)), time.perf_counter() - started_at, setup_s)
+                               int(np.sum(steps)), time.perf_counter() - started_at, setup_s, observation_stats)
 
 
 class RolloutError(RuntimeError):

@@ -1,11 +1,13 @@
 """Rollout overhead: what make_env's wrappers and the policy add on top of the raw env.step.
 
-    python bench/rollout.py [--game bullet_ant] [--episodes 6] [--episode_len 500] [--repeats 3]
+    python bench/rollout.py [--game bullet_ant] [--episodes 6] [--episode_len 500] [--repeats 3] [--obs_norm]
 
 Times each episode a few times (the best counts) and alternates, so machine load hits all alike:
   simulate   model.simulate() on make_env's env (policy + wrappers + NaN checks),
   replay     the raw unwrapped env stepped with the very actions simulate() took (same physics),
   random     the raw unwrapped env stepped with uniform random actions, same episode lengths.
+With --obs_norm, simulate works as a training worker with normalisation does: the policy reads
+normalised observations and every observation is gathered into the statistics.
 The overhead is simulate vs replay; random actions change the physics' cost, so that ratio is
 shown too. Target: policy + wrappers cost at most 10% on top of raw env.step.
 """
@@ -52,12 +54,18 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--episode_len", type=int, default=500, help="max steps per episode")
     parser.add_argument("--repeats", type=int, default=3, help="timings per episode; the best counts")
+    parser.add_argument("--obs_norm", action="store_true", help="normalise observations and gather their statistics")
     args = parser.parse_args(argv)
 
     game = config.get_game(args.game)
     policy = model.make_model(game)
     rng = np.random.default_rng(0)
     policy.set_model_params(policy.random_params(rng, stdev=0.1))
+    gather = None
+    if args.obs_norm:
+        gather = model.ObservationStats(game.input_size)
+        policy.set_observation_normalization(model.ObservationNormalization(
+            np.zeros(game.input_size), np.ones(game.input_size)))
     env = model.make_env(game)
     recorder = ActionRecorder(model.make_env(game))
     with config.silenced_stdout():
@@ -81,7 +89,7 @@ def main(argv=None) -> int:
                 if kind == "simulate":
                     start_s = time.perf_counter()
                     _, steps = model.simulate(policy, env, num_episode=1, seed=seed,
-                                              max_len=args.episode_len)
+                                              max_len=args.episode_len, observation_stats=gather)
                     elapsed_s = time.perf_counter() - start_s
                     assert steps[0] == len(policy_actions), "simulate is not reproducible"
                 else:
@@ -93,7 +101,8 @@ def main(argv=None) -> int:
         total_steps += len(policy_actions)
 
     per_step_us = {kind: total_s / total_steps * 1e6 for kind, total_s in totals_s.items()}
-    print(f"{game.name} ({game.param_count} params), {total_steps} steps in {args.episodes} episodes")
+    print(f"{game.name} ({game.param_count} params), {total_steps} steps in {args.episodes} episodes"
+          + (", observations normalised and gathered" if args.obs_norm else ""))
     for kind, value_us in per_step_us.items():
         print(f"  {kind:8s} {value_us:8.1f} us/step  ({totals_s[kind]:.3f} s)")
     obs = raw_env.observation_space.sample()

@@ -136,7 +136,7 @@ def test_evaluations_ignore_arrival_order_and_a_nan_one_is_never_the_best():
     scores = set()
     for seed in range(50):
         order = np.random.default_rng(seed).permutation(len(results))
-        scores.add(float(np.mean(train.summarise(settings, [results[i] for i in order])[3])))
+        scores.add(float(np.mean(train.summarise(settings, [results[i] for i in order]).eval_rewards)))
     assert len(scores) == 1
 
     evolution = train.Evolution(es.make_optimizer("cma", 6, 8, seed=1))

@@ -1,0 +1,234 @@
+"""The learning mechanisms: observation normalisation, alive-bonus removal, ClipUp, networks from
+the command line, --steps budgets and the per-game recipes; end to end over real MPI ranks where
+it matters (layouts, resume, replay)."""
+
+import json
+import os
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from test_train import MPIEXEC, ROOT, comparable, load, run_train
+
+import config
+import es
+import model
+import mpi_protocol
+import train
+
+HOPPER = "bullet_hopper"
+# The hopper's recipe (pepg + clipup, linear, normalised, no alive bonus) at toy sizes; early
+# hopper episodes last 10 to 60 steps, so a generation takes a fraction of a second.
+HOPPER_QUICK = [HOPPER, "--eval_steps", "2", "--eval_episodes", "2"]
+HOPPER_RUN = "bullet_hopper-h0.pepg.1.8"
+
+
+def test_observation_stats_merge_in_any_grouping_to_the_moments_of_all_rows():
+    rows = np.random.default_rng(0).normal([1.0, -3.0, 0.0], [2.0, 0.5, 1e-4], size=(300, 3))
+    whole = model.ObservationStats(3)
+    whole.add_episode(rows)
+    merged = model.ObservationStats(3)
+    for part in np.split(rows, [7, 100, 101, 250]):
+        piece = model.ObservationStats(3)
+        piece.add_episode(part)
+        merged.add(piece)
+    assert merged.count == whole.count == 300
+    normalization = merged.normalization()
+    np.testing.assert_allclose(normalization.mean, rows.mean(axis=0), rtol=1e-12, atol=1e-12)
+    # The third value barely varies: its std is floored, so it is scaled by at most 1 / 0.1.
+    np.testing.assert_allclose(normalization.std[:2], rows.std(axis=0)[:2], rtol=1e-9)
+    assert normalization.std[2] == pytest.approx(np.sqrt(model.ObservationStats.MIN_VARIANCE))
+    assert model.ObservationStats(3).normalization() is None
+
+
+def test_the_policy_sees_normalised_observations_in_both_paths():
+    game = config.with_network(config.get_game(HOPPER), ())
+    policy = model.make_model(game)
+    params = policy.random_params(np.random.default_rng(1), 0.3)
+    policy.set_model_params(params)
+    observation = np.random.default_rng(2).normal(size=game.input_size)
+    normalization = model.ObservationNormalization(np.full(game.input_size, 0.5), np.full(game.input_size, 2.0))
+    raw_action = policy.get_action(observation, 3, deterministic=True).copy()
+    policy.set_observation_normalization(normalization)
+    action = policy.get_action(observation, 3, deterministic=True)
+    policy.set_observation_normalization(None)
+    assert np.allclose(action, policy.get_action((observation - 0.5) / 2.0, 3, deterministic=True))
+    assert not np.allclose(action, raw_action)
+    policy.set_observation_normalization(normalization)
+    assert np.allclose(policy.forward(observation[None, :], 3)[0], action)
+
+
+def test_removing_the_alive_bonus_lowers_training_rewards_by_one_a_step():
+    game = config.with_network(config.get_game(HOPPER), ())
+    policy = model.make_model(game)
+    policy.set_model_params(policy.random_params(np.random.default_rng(3), 0.2))
+    env = model.make_env(game)
+    plain, steps = model.simulate(policy, env, num_episode=2, seed=5)
+    stats = model.ObservationStats(game.input_size)
+    shaped, shaped_steps = model.simulate(policy, env, num_episode=2, seed=5, reward_offset=game.alive_bonus,
+                                          observation_stats=stats)
+    assert shaped_steps == steps and stats.count == sum(steps)  # every observation the policy saw, no more
+    assert np.allclose(np.array(plain) - np.array(shaped), np.array(steps) * 1.0)
+
+
+def test_clipup_never_exceeds_its_max_speed_and_follows_the_gradient():
+    rule = es.ClipUp(3, max_speed=0.5)
+    gradient = np.array([3.0, 4.0, 0.0])
+    first = rule.step(gradient, 0.1)
+    assert np.allclose(first, 0.1 * gradient / 5.0)  # a unit-length gradient times the step size
+    for _ in range(100):
+        change = rule.step(gradient, 0.1)
+    assert np.linalg.norm(change) == pytest.approx(0.5)
+    assert np.allclose(change / np.linalg.norm(change), gradient / 5.0)
+    default = es.ClipUp(3)
+    for _ in range(100):
+        change = default.step(gradient, 0.1)
+    assert np.linalg.norm(change) == pytest.approx(0.2)  # twice the step size
+
+
+@pytest.mark.parametrize("optimizer", ["pepg", "openes"])
+def test_clipup_optimizers_climb_a_quadratic_and_restore_exactly(optimizer):
+    solver = es.make_optimizer(optimizer, 20, 16, sigma_init=0.1, seed=4, update_rule="clipup",
+                               learning_rate=0.05, learning_rate_limit=0.05, weight_decay=0.0)
+    target = np.linspace(-1, 1, 20)
+    start = np.sum((solver.current_param() - target) ** 2)
+    for generation in range(150):
+        if generation == 75:
+            solver = pickle.loads(pickle.dumps(solver))
+            copy = es.restore(solver.get_state())
+        candidates = solver.ask()
+        fitness = -np.sum((candidates - target) ** 2, axis=1)
+        solver.tell(fitness)
+        if generation >= 75:
+            copy.ask()
+            copy.tell(fitness)
+    assert np.sum((solver.current_param() - target) ** 2) < 0.05 * start
+    assert np.array_equal(copy.current_param(), solver.current_param())
+
+
+def test_the_recipe_fills_what_the_command_line_does_not_give():
+    settings = train.parse_settings([HOPPER, "-n", "2", "-t", "16"])
+    recipe = config.TRAINING_RECIPES[HOPPER]
+    assert (settings.optimizer, settings.hidden, settings.obs_norm, settings.remove_alive_bonus) == (
+        recipe["optimizer"], recipe["hidden"], True, True)
+    assert settings.update_rule == "clipup" and settings.run_name == "bullet_hopper-h0.pepg.1.32"
+    given = train.parse_settings([HOPPER, "--obs_norm", "0", "--hidden", "64,32", "--learning_rate", "0.02"])
+    assert (given.obs_norm, given.hidden, given.learning_rate, given.update_rule) == (False, "64,32", 0.02, "clipup")
+    # Another optimizer takes the recipe's game settings but none of its optimizer's.
+    other = train.parse_settings([HOPPER, "-o", "cma"])
+    assert other.obs_norm and other.hidden == "0" and other.update_rule is None and other.sigma_decay is None
+    # Games without a recipe keep the global defaults, estool's network included.
+    plain = train.parse_settings(["cartpole_swingup"])
+    assert not plain.obs_norm and plain.hidden is None and plain.run_name == "cartpole_swingup.cma.1.32"
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["cartpole_swingup", "--remove_alive_bonus"], "pays no alive bonus"),
+    (["cartpole_swingup", "--hidden", "64,x"], "expected layer sizes"),
+    (["cartpole_swingup", "--hidden", "-3"], "expected layer sizes"),
+    (["cartpole_swingup", "-o", "cma", "--update_rule", "clipup"], "applies to -o pepg and -o openes only"),
+    (["cartpole_swingup", "-o", "pepg", "--learning_rate", "0"], "--learning_rate must be a positive number"),
+    (["cartpole_swingup", "--steps", "0"], "--steps must be at least 1"),
+    (["cartpole_swingup", "--activation", "swish"], "invalid choice"),
+])
+def test_bad_learning_flags_are_one_line_errors(tmp_path, arguments, message):
+    completed = run_train(arguments, tmp_path, expect_status=2)
+    assert message in completed.stderr and "Traceback" not in completed.stderr
+    assert len(completed.stderr.strip().splitlines()) == 1, completed.stderr
+
+
+def hopper_history(log_dir):
+    return comparable(load(log_dir, HOPPER_RUN, ".hist.json"))
+
+
+def test_normalised_history_does_not_depend_on_the_layout(tmp_path):
+    layouts = [(["-n", "1", "-t", "8"], ()), (["-n", "2", "-t", "4"], ()), (["-n", "4", "-t", "2"], (MPIEXEC, "-n", "3"))]
+    histories, normalizations = [], []
+    for index, (layout, launcher) in enumerate(layouts):
+        run_train(HOPPER_QUICK + ["--generations", "4", "-s", "2"] + layout, tmp_path / str(index), launcher)
+        histories.append(hopper_history(tmp_path / str(index)))
+        normalizations.append(load(tmp_path / str(index), HOPPER_RUN, ".json")["observation_normalization"])
+    assert histories[0] == histories[1] == histories[2] and len(histories[0]) == 4
+    assert normalizations[0] == normalizations[1] == normalizations[2]
+    assert len(normalizations[0]["mean"]) == 15 and min(normalizations[0]["std"]) > 0
+
+
+def test_normalised_resume_equals_the_uninterrupted_run_and_counts_steps(tmp_path):
+    run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--generations", "5"], tmp_path / "straight")
+    run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--generations", "2"], tmp_path / "resumed")
+    run_train(HOPPER_QUICK + ["-n", "4", "-t", "2", "--generations", "5", "--resume"], tmp_path / "resumed")
+    assert hopper_history(tmp_path / "straight") == hopper_history(tmp_path / "resumed")
+    straight = load(tmp_path / "straight", HOPPER_RUN, ".json")
+    assert straight == {**load(tmp_path / "resumed", HOPPER_RUN, ".json"), "meta": straight["meta"]}
+    history = load(tmp_path / "straight", HOPPER_RUN, ".hist.json")
+    rows = [dict(zip(history["columns"], row)) for row in history["rows"]]
+    assert rows[-1]["train_steps_total"] == sum(row["train_steps"] for row in rows)
+    # Evaluations are counted apart: the generations with one took more steps than they trained.
+    assert all(row["steps"] > row["train_steps"] for row in rows if row["eval_score"] is not None)
+
+
+def test_steps_budget_stops_the_run_and_a_resume_counts_the_steps_it_has(tmp_path):
+    first = run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--steps", "1500"], tmp_path)
+    assert "training steps taken (--steps 1500)" in first.stdout
+    history = load(tmp_path, HOPPER_RUN, ".hist.json")
+    totals = [row[history["columns"].index("train_steps_total")] for row in history["rows"]]
+    assert totals[-1] >= 1500 > totals[-2]
+    again = run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--steps", "1500", "--resume"], tmp_path)
+    assert "training steps taken" in again.stdout
+    assert len(load(tmp_path, HOPPER_RUN, ".hist.json")["rows"]) == len(totals)  # nothing left to do
+
+
+def replay(game, path, *extra):
+    completed = subprocess.run([sys.executable, os.path.join(ROOT, "model.py"), game, str(path), *extra],
+                               cwd=ROOT, capture_output=True, text=True, timeout=120)
+    return completed
+
+
+def test_files_carry_the_network_and_normalisation_and_model_py_replays_them(tmp_path):
+    run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--generations", "4"], tmp_path)
+    best_path = tmp_path / (HOPPER_RUN + ".best.json")
+    best = json.loads(best_path.read_text())
+    assert best["network"]["hidden"] == [] and len(best["params"]) == 15 * 3 + 3 + 3  # obs + time input -> 3
+    assert best["observation_normalization"] is not None
+    replayed = replay(HOPPER, best_path, "--episodes", "2")
+    assert replayed.returncode == 0, replayed.stderr
+    # The replay uses the file's statistics: without them the same parameters play differently.
+    raw = dict(best, observation_normalization=None)
+    (tmp_path / "raw.json").write_text(json.dumps(raw))
+    replayed_raw = replay(HOPPER, tmp_path / "raw.json", "--episodes", "2")
+    assert replayed_raw.returncode == 0 and replayed_raw.stdout != replayed.stdout
+    # And its score is the one the workers saw: the same episodes replayed in-process.
+    loaded = model.load_param_file(str(best_path), config.get_game(HOPPER))
+    rewards, _ = model.simulate(loaded.policy(), model.make_env(loaded.game), num_episode=2, seed=0, train_mode=False)
+    assert "reward %.4f" % rewards[0] in replayed.stdout
+    # A file for another network, or with broken statistics, is a one-line error.
+    for broken in (dict(best, network=dict(best["network"], hidden=[7])),
+                   dict(best, observation_normalization={"mean": [0.0] * 3, "std": [1.0] * 3}),
+                   dict(best, observation_normalization={"mean": [0.0] * 15, "std": [0.0] * 15})):
+        (tmp_path / "broken.json").write_text(json.dumps(broken))
+        refused = replay(HOPPER, tmp_path / "broken.json")
+        assert refused.returncode == 2 and "Traceback" not in refused.stderr, refused.stderr
+        assert len(refused.stderr.strip().splitlines()) == 1
+
+
+def test_hidden_flag_names_the_network_in_files_and_model_py_rebuilds_it(tmp_path):
+    arguments = ["cartpole_swingup", "-n", "1", "-t", "4", "--generations", "2", "--hidden", "8,4",
+                 "--activation", "relu", "--eval_steps", "1", "--eval_episodes", "2"]
+    run_train(arguments, tmp_path)
+    name = "cartpole_swingup-h8-4-relu.cma.1.4"
+    current = load(tmp_path, name, ".json")
+    assert current["network"]["hidden"] == [8, 4] and current["network"]["activation"] == "relu"
+    assert len(current["params"]) == (5 * 8 + 8) + (8 * 4 + 4) + (4 * 1 + 1)
+    assert current["observation_normalization"] is None
+    replayed = replay("cartpole_swingup", tmp_path / (name + ".best.json"))
+    assert replayed.returncode == 0 and "episode 0: reward" in replayed.stdout, replayed.stderr
+
+
+def test_conclude_traffic_grows_with_the_observation_not_the_network():
+    stats = model.ObservationStats(28)
+    stats.add_episode(np.ones((50, 28)))
+    small = mpi_protocol.Conclude(3, np.zeros(32), None, -1, stats)
+    assert len(pickle.dumps(small)) < 2000
