@@ -10,6 +10,10 @@ exp(0.5 * log_std + noise_bias) is added before the layer's activation in stocha
 Hidden layers use tanh (relu for 'relu' games); the output layer uses the game's activation. estool
 indexed a 3-list of activations by layer, so its one-hidden-layer nets used the hidden activation
 on the output; every such estool game is 'tanh', where the two agree.
+
+A file of ours names its network ("network": train.py's --hidden/--activation) and the
+observation normalization its parameters were evaluated with; load_param_file rebuilds both,
+and files without them (estool's, older ones) replay on the game's network with raw observations.
 """
 
 from __future__ import annotations

@@ -230,6 +230,18 @@ def settings_given(argv):
     return {name for name, value in vars(parser.parse_args(argv)).items() if value is not not_given}
 
 
+def recipe_flags(game_name):
+    """A game's recipe as the flags that spell it out, for the README's table."""
+    recipe = dict(config.TRAINING_RECIPES[game_name])
+    recipe.update(recipe.pop("optimizer_settings", {}))
+    flags = {field.name: (dict(field.metadata).get("flags") or ("--" + field.name,))[-1]
+             for field in dataclasses.fields(Settings)}
+    words = []
+    for name, value in recipe.items():
+        words.append(flags[name] if value is True else "%s %s" % (flags[name], "0" if value is False else value))
+    return " ".join(words)
+
+
 def check_settings(settings):
     """Catch nonsense before any rank starts; returns the game. Raises UsageError."""
     positive = ("num_worker", "num_worker_trial", "num_episode", "eval_steps", "eval_episodes")

@@ -50,7 +50,7 @@ def read_rows(path):
     return [dict(zip(table["columns"], row)) for row in table["rows"]]
 
 
-def plot_curves(curves, game_name, png_path):
+def plot_curves(curves, finals, game_name, png_path):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -64,9 +64,12 @@ def plot_curves(curves, game_name, png_path):
         axes.plot([steps_by_generation[row["generation"]] for row in evaluations],
                   [row["eval_score"] for row in evaluations], color=line.get_color(), linewidth=1.8,
                   marker="o", markersize=2.5, label="seed %d: evaluation of the mean" % seed)
+        axes.plot([history[-1]["train_steps_total"]], [finals[seed]], color=line.get_color(), marker="*",
+                  markersize=11, linestyle="none")
     axes.set_xlabel("training environment steps")
     axes.set_ylabel("episode return")
-    axes.set_title("%s (thin: population mean fitness, training reward)" % game_name, fontsize=10)
+    axes.set_title("%s (star: final mean on fresh episodes; thin: population's mean training fitness)" % game_name,
+                   fontsize=9)
     axes.grid(alpha=0.3)
     axes.legend(fontsize=8)
     figure.tight_layout()
@@ -76,7 +79,7 @@ def plot_curves(curves, game_name, png_path):
     plt.close(figure)
 
 
-def main():
+def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("game")
     parser.add_argument("--steps", type=int, required=True, help="training environment steps per seed")
@@ -84,14 +87,15 @@ def main():
     parser.add_argument("--episodes", type=int, default=20, help="fresh episodes per replay")
     parser.add_argument("--out", default=os.path.join(ROOT, "log", "learning"), help="where the runs' logs go")
     parser.add_argument("--png", help="learning-curve PNG (default: OUT/GAME.learning.png)")
-    parser.add_argument("train_arguments", nargs=argparse.REMAINDER)
-    args = parser.parse_args()
-    train_arguments = [args.game] + [argument for argument in args.train_arguments if argument != "--"]
+    argv = sys.argv[1:] if argv is None else list(argv)
+    split = argv.index("--") if "--" in argv else len(argv)
+    args = parser.parse_args(argv[:split])
+    train_arguments = [args.game] + argv[split + 1:]
     settings = train.parse_settings(train_arguments + ["--steps", str(args.steps)])
     print("%s: %s" % (args.game, " ".join(train_arguments[1:]) or "(the game's recipe and defaults)"), flush=True)
     print("%5s %12s %12s %12s %10s %10s" % ("seed", "final mean", "best file", "train steps", "wall s", "steps/s"),
           flush=True)
-    curves, finals = {}, []
+    curves, finals = {}, {}
     for seed in args.seeds:
         log_dir = os.path.join(args.out, "%s.seed%d" % (args.game, seed))
         command = [sys.executable, os.path.join(ROOT, "train.py")] + train_arguments + [
@@ -105,15 +109,15 @@ def main():
         final_mean, _ = replay_mean(args.game, paths["current"], args.episodes)
         best = "%12.1f" % replay_mean(args.game, paths["best"], args.episodes)[0] if os.path.exists(
             paths["best"]) else "%12s" % "-"
-        finals.append(final_mean)
+        finals[seed] = final_mean
         train_steps = history[-1]["train_steps_total"]
         print("%5d %12.1f %s %12d %10.0f %10.0f" % (seed, final_mean, best, train_steps, wall_s, train_steps / wall_s),
               flush=True)
     print("final mean over %d episodes, mean of %d seeds: %.1f (min %.1f)"
-          % (args.episodes, len(finals), float(np.mean(finals)), float(np.min(finals))))
+          % (args.episodes, len(finals), float(np.mean(list(finals.values()))), float(np.min(list(finals.values())))))
     png_path = args.png or os.path.join(args.out, "%s.learning.png" % args.game)
     os.makedirs(os.path.dirname(os.path.abspath(png_path)), exist_ok=True)
-    plot_curves(curves, args.game, png_path)
+    plot_curves(curves, finals, args.game, png_path)
     print("learning curves: %s" % png_path)
     return 0
 

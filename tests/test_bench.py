@@ -59,3 +59,14 @@ def test_solve_rate_reports_every_seed():
     output = run_bench("solve_rate.py", "--seeds", "0", "1", "--", "cartpole_swingup", "-n", "1", "-t", "4",
                        "--generations", "2", "--eval_steps", "1", "--eval_episodes", "2")
     assert [row[0] for row in table_rows(output, r"\s+\d+\s+-?[0-9.]+\s")] == ["0", "1"]
+
+
+def test_learning_reports_every_seed_and_draws_its_curve(tmp_path):
+    png = tmp_path / "curve.png"
+    output = run_bench("learning.py", "bullet_hopper", "--steps", "600", "--seeds", "0", "1", "--episodes", "2",
+                       "--out", str(tmp_path), "--png", str(png), "--", "-n", "1", "-t", "4", "--eval_steps", "2",
+                       "--eval_episodes", "2")
+    rows = table_rows(output, r"\s+\d+\s+-?[0-9.]+\s")
+    assert [row[0] for row in rows] == ["0", "1"]
+    assert all(int(row[3]) >= 600 for row in rows)  # the budget was spent, in training steps
+    assert png.stat().st_size > 10_000 and "learning curves: %s" % png in output

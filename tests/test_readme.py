@@ -35,3 +35,9 @@ def test_every_train_flag_is_in_the_flags_table_with_its_default():
             cell = line.split("|")[2].strip().strip("`")
             if isinstance(default, (int, float)) and not isinstance(default, bool):
                 assert float(cell) == default, flag
+
+
+def test_every_recipe_is_in_the_readme_as_its_flags():
+    text = readme()
+    for game_name in config.TRAINING_RECIPES:
+        assert "| `%s` | `%s` |" % (game_name, train.recipe_flags(game_name)) in text
