@@ -123,7 +123,7 @@ class Game:
 
 
 def _estool_games() -> tuple[Game, ...]:
-    """estool's games that have an environment here (see shared/ESTOOL_GAMES.md).
+    """estool's games that have an environment here (docs/estool_games.md lists them).
 
     Left out, for want of the env: bullet_cartpole (no CartPoleContinuousBulletEnv in
     pybullet_envs_gymnasium), bullet_ant_custom (NoDeathAnt), slimevolley, rocketlander, carracing

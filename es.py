@@ -1,4 +1,4 @@
-"""Evolution strategies behind one ask/tell interface: CMA-ES, PEPG, OpenAI-ES, a simple GA.
+"""Evolution strategies behind one ask/tell interface: CMA-ES, PEPG, OpenAI-ES, a simple GA, SNES.
 
 Every optimizer MAXIMISES fitness and is used the same way::
 
@@ -26,7 +26,7 @@ never read or written.  ``ask()`` is a deterministic function of the optimizer s
 replicas built from the same arguments (or the same state) that are told the same fitness
 vectors stay bit-identical.  For PEPG, OpenES and SimpleGA each ``ask()`` draws a 64-bit
 ``generation_seed`` and the random numbers of row j (or antithetic pair j) come from
-``numpy.random.SeedSequence([generation_seed, j])``, so ``candidate(j)`` rebuilds one row
+``numpy.random.SeedSequence([generation_seed, j])`` (SNES likewise), so ``candidate(j)`` rebuilds one row
 from the distribution state without computing the others.  CMA-ES samples through pycma
 (its mirrored / TPA-injected rows cannot be rebuilt one by one), so there every replica
 runs pycma's ask and ``candidate(j)`` returns the row cached by the last ``ask()``.
@@ -616,6 +616,66 @@ class PEPG(MeanCentredStrategy):
         return float(np.sqrt(np.mean(self.sigma * self.sigma)))
 
 
+# ---------------------------------------------------------------- SNES
+
+def nes_utilities(fitness):
+    """NES's rank utilities (Wierstra et al. 2014): log-shaped weights on the better half,
+    summing to 0 over the population; tied rows share the utility of their average rank."""
+    popsize = fitness.size
+    position_from_best = (0.5 - centered_ranks(fitness)) * (popsize - 1) + 1.0  # 1 for the best
+    weights = np.maximum(0.0, math.log(popsize / 2.0 + 1.0) - np.log(position_from_best))
+    return weights / weights.sum() - 1.0 / popsize
+
+
+class SNES(EvolutionStrategy):
+    """Separable NES (Schaul et al. 2011): a Gaussian with one sigma per parameter; the mean and
+    the log-sigmas follow the natural gradient of the rank utilities, with mirrored samples
+    (row k and row k + popsize/2). Its defaults are the paper's: mean learning rate 1, sigma
+    learning rate (3 + ln n) / (5 sqrt n); nothing to tune but sigma_init and the population.
+    """
+
+    def __init__(self, num_params, sigma_init=0.10, popsize=256, center_learning_rate=1.0,
+                 sigma_learning_rate=None, weight_decay=0.0, forget_best=True, seed=None, x0=None):
+        super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
+        if self.popsize % 2:
+            raise ValueError(f"SNES samples mirrored pairs and needs an even popsize, got {self.popsize}")
+        self.sigma_init = _require_real("sigma_init", sigma_init, low=0.0, low_open=True)
+        self.center_learning_rate = _require_real("center_learning_rate", center_learning_rate, low=0.0,
+                                                  low_open=True)
+        if sigma_learning_rate is None:
+            sigma_learning_rate = (3.0 + math.log(self.num_params)) / (5.0 * math.sqrt(self.num_params))
+        self.sigma_learning_rate = _require_real("sigma_learning_rate", sigma_learning_rate, low=0.0)
+        self.mu = _initial_mean(x0, self.num_params)
+        self.sigma = np.full(self.num_params, self.sigma_init)
+
+    def _sample(self, generation_seed):
+        noise = _standard_normal_rows(generation_seed, self.popsize // 2, self.num_params)
+        noise = np.concatenate([noise, -noise])
+        return self.mu + self.sigma * noise, noise
+
+    def _rebuild(self, index):
+        pair = index % (self.popsize // 2)
+        noise = _row_generator(self.generation_seed, pair).standard_normal(self.num_params)
+        return self.mu + self.sigma * (noise if index == pair else -noise)
+
+    def _update(self, fitness, finite):
+        utilities = nes_utilities(self._penalised(fitness))
+        noise = self._noise
+        self.mu = self.mu + self.center_learning_rate * self.sigma * (utilities @ noise)
+        sigma_gradient = utilities @ (noise * noise - 1.0)
+        self.sigma = np.maximum(self.sigma * np.exp(0.5 * self.sigma_learning_rate * sigma_gradient), SIGMA_FLOOR)
+
+    def current_param(self):
+        """The distribution mean."""
+        return self.mu.copy()
+
+    def _set_center(self, params):
+        self.mu = params.copy()
+
+    def rms_stdev(self):
+        return float(np.sqrt(np.mean(self.sigma * self.sigma)))
+
+
 # ---------------------------------------------------------------- simple GA
 
 class SimpleGA(EvolutionStrategy):
@@ -690,9 +750,9 @@ class SimpleGA(EvolutionStrategy):
 
 # ---------------------------------------------------------------- construction helpers
 
-OPTIMIZER_CLASSES = (CMAES, PEPG, OpenES, SimpleGA)
+OPTIMIZER_CLASSES = (CMAES, PEPG, OpenES, SimpleGA, SNES)
 
-OPTIMIZER_NAMES = ("cma", "pepg", "ses", "openes", "ga")
+OPTIMIZER_NAMES = ("cma", "pepg", "ses", "openes", "ga", "snes")
 
 
 def restore(state):
@@ -721,6 +781,8 @@ def make_optimizer(name, num_params, popsize, sigma_init=0.10, seed=None, weight
               popsize), weight_decay 0.005, rank_fitness True.
       ga:     SimpleGA, sigma_decay 0.999, sigma_limit 0.02, elite_ratio 0.1,
               weight_decay 0.005.
+      snes:   SNES with the paper's learning rates, mirrored sampling (even popsize),
+              weight_decay 0.
     sigma_init defaults to estool's 0.10.
     """
     presets = {
@@ -735,6 +797,7 @@ def make_optimizer(name, num_params, popsize, sigma_init=0.10, seed=None, weight
                             "antithetic": True, "weight_decay": 0.005}),
         "ga": (SimpleGA, {"sigma_decay": 0.999, "sigma_limit": 0.02, "elite_ratio": 0.1,
                           "weight_decay": 0.005}),
+        "snes": (SNES, {"weight_decay": 0.0}),
     }
     if name not in presets:
         raise ValueError(f"unknown optimizer {name!r}; choose one of {', '.join(OPTIMIZER_NAMES)}")

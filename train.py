@@ -48,7 +48,7 @@ import es
 import mpi_protocol
 import run_files
 
-OPTIMIZERS = ("cma", "pepg", "ses", "openes", "ga")
+OPTIMIZERS = es.OPTIMIZER_NAMES
 TRAIN_STREAM, EVAL_STREAM = 0, 1
 JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
 STOP_GRACE_S = 10.0  # how long workers told to stop may take to finish the episode they are in
@@ -91,7 +91,7 @@ class Settings:
         "help": "L2 pull toward zero on the fitness; optimizer default if unset"})
     hidden: Optional[str] = dataclasses.field(default=None, metadata={
         "type": "hidden_layers", "metavar": "SIZES",
-        "help": "hidden layer sizes, e.g. 64,32; 0 is a linear policy; the game's own network if unset"})
+        "help": "hidden layer sizes, e.g. 64,32; 0 is a linear policy; game: the game's own (estool's) network"})
     activation: Optional[str] = dataclasses.field(default=None, metadata={
         "choices": config.ACTIVATIONS, "help": "the network's activation, named as in config.py; the game's if unset"})
     obs_norm: bool = dataclasses.field(default=False, metadata={
@@ -140,7 +140,9 @@ def network_tag(settings):
 
 
 def hidden_layers(text):
-    """`--hidden 64,32` -> '64,32'; `--hidden 0` -> '0' (a linear policy)."""
+    """`--hidden 64,32` -> '64,32'; `--hidden 0` -> '0' (a linear policy); `--hidden game` -> None (the game's own)."""
+    if text == "game":
+        return None
     sizes = layer_sizes(text)
     if sizes is None:
         raise argparse.ArgumentTypeError("expected layer sizes such as 64,32 or 0 for a linear policy, got %r" % text)
@@ -276,8 +278,8 @@ def check_settings(settings):
         raise UsageError("--cma_diagonal applies to -o cma only")
     if settings.antithetic is not None and settings.optimizer != "openes":
         raise UsageError("--antithetic applies to -o openes only (pepg and ses always sample symmetrically)")
-    if settings.sigma_decay is not None and settings.optimizer == "cma":
-        raise UsageError("--sigma_decay does not apply to -o cma, which adapts its step size itself")
+    if settings.sigma_decay is not None and settings.optimizer in ("cma", "snes"):
+        raise UsageError("--sigma_decay does not apply to -o %s, which adapts its step size itself" % settings.optimizer)
     if settings.seed_start < 0:
         raise UsageError("--seed_start must be zero or positive, got %d" % settings.seed_start)
     if settings.resume and settings.fresh:

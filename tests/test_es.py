@@ -48,8 +48,10 @@ FACTORIES = {
     "ga": lambda seed=1, **kw: es.SimpleGA(NUM_PARAMS, sigma_init=1.0, popsize=32,
                                            sigma_decay=0.97, sigma_limit=1e-6, weight_decay=0.0,
                                            seed=seed, **kw),
+    "snes": lambda seed=1, **kw: es.SNES(NUM_PARAMS, sigma_init=1.0, popsize=16, forget_best=False, seed=seed,
+                                         **kw),
 }
-SOLVING = ["cma", "pepg", "ses", "openes", "ga"]
+SOLVING = ["cma", "pepg", "ses", "openes", "ga", "snes"]
 
 
 def run_generations(solver, num_generations, fitness_fn=population_fitness):
@@ -59,7 +61,7 @@ def run_generations(solver, num_generations, fitness_fn=population_fitness):
 
 
 @pytest.mark.parametrize("name,tolerance", [("cma", 1e-6), ("pepg", 1e-3), ("ses", 1e-3),
-                                            ("openes", 1e-2), ("ga", 1e-3)])
+                                            ("openes", 1e-2), ("ga", 1e-3), ("snes", 1e-3)])
 def test_solves_sphere(name, tolerance):
     solver = run_generations(FACTORIES[name](), 300)
     best_params, best_fitness, generation_best, rms_stdev = solver.result()
@@ -312,7 +314,7 @@ def test_make_optimizer_presets(name):
     assert solver.num_params == 5 and solver.popsize == 16 and solver.weight_decay == 0.0
     run_generations(solver, 2)
     expected = {"cma": es.CMAES, "pepg": es.PEPG, "ses": es.PEPG, "openes": es.OpenES,
-                "ga": es.SimpleGA}[name]
+                "ga": es.SimpleGA, "snes": es.SNES}[name]
     assert type(solver) is expected
     if name == "ses":
         assert solver.elite_popsize > 0
@@ -337,6 +339,7 @@ def test_make_optimizer_presets(name):
     (lambda: es.OpenES(3, x0=[1.0, 2.0]), "x0"),
     (lambda: es.OpenES(3, update_rule="rmsprop"), "update_rule"),
     (lambda: es.make_optimizer("nes", 3, 8), "unknown optimizer"),
+    (lambda: es.SNES(3, popsize=5), "even popsize"),
 ])
 def test_invalid_arguments_raise_value_error(build, message):
     with pytest.raises(ValueError, match=message):

@@ -11,7 +11,7 @@ import pytest
 import config
 import model
 
-# Parameter counts from estool's game table (shared/ESTOOL_GAMES.md), an independent check of the
+# Parameter counts from estool's game table (docs/estool_games.md), an independent check of the
 # layout arithmetic. bullet_reacher uses robo_reacher's net.
 ESTOOL_PARAM_COUNTS = {
     "cartpole_swingup": 71,

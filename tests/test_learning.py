@@ -117,6 +117,9 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     assert settings.update_rule == "clipup" and settings.run_name == "bullet_hopper-h0.pepg.1.32"
     given = train.parse_settings([HOPPER, "--obs_norm", "0", "--hidden", "64,32", "--learning_rate", "0.02"])
     assert (given.obs_norm, given.hidden, given.learning_rate, given.update_rule) == (False, "64,32", 0.02, "clipup")
+    estool_network = train.parse_settings([HOPPER, "--hidden", "game"])
+    assert estool_network.hidden is None and train.game_of(estool_network) is config.get_game(HOPPER)
+    assert estool_network.run_name == "bullet_hopper.pepg.1.32"
     # Another optimizer takes the recipe's game settings but none of its optimizer's.
     other = train.parse_settings([HOPPER, "-o", "cma"])
     assert other.obs_norm and other.hidden == "0" and other.update_rule is None and other.sigma_decay is None
