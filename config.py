@@ -196,7 +196,7 @@ def _estool_games() -> tuple[Game, ...]:
 # only when the run's optimizer is the recipe's.
 TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
     "bullet_hopper": types.MappingProxyType({
-        "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": True,
+        "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0,
         "optimizer_settings": types.MappingProxyType({
             "update_rule": "clipup", "learning_rate": 0.0075, "sigma_init": 0.04, "sigma_decay": 1.0,
             "weight_decay": 0.0}),

@@ -96,8 +96,10 @@ class Settings:
         "choices": config.ACTIVATIONS, "help": "the network's activation, named as in config.py; the game's if unset"})
     obs_norm: bool = dataclasses.field(default=False, metadata={
         "help": "feed the policy observations normalised by the running mean and std of all training episodes"})
-    remove_alive_bonus: bool = dataclasses.field(default=False, metadata={
-        "help": "train without the per-step alive bonus of pybullet's walkers (evaluations keep the env's reward)"})
+    remove_alive_bonus: float = dataclasses.field(default=0.0, metadata={
+        "type": "fraction", "nargs": "?", "const": 1.0, "metavar": "FRACTION",
+        "help": "train without the per-step alive bonus of pybullet's walkers (a bare flag: all of it; 0.5: half); "
+                "evaluations keep the env's reward"})
     update_rule: Optional[str] = dataclasses.field(default=None, metadata={
         "choices": tuple(es.UPDATE_RULES), "help": "how pepg and openes move the mean: adam (default), sgd, clipup"})
     learning_rate: Optional[float] = dataclasses.field(default=None, metadata={
@@ -147,6 +149,17 @@ def hidden_layers(text):
     if sizes is None:
         raise argparse.ArgumentTypeError("expected layer sizes such as 64,32 or 0 for a linear policy, got %r" % text)
     return ",".join(map(str, sizes)) or "0"
+
+
+def fraction(text):
+    """A number from 0 to 1."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError("expected a fraction from 0 to 1, got %r" % text)
+    return value
 
 
 def layer_sizes(hidden):
@@ -288,7 +301,7 @@ def check_settings(settings):
         game = game_of(settings)
     except config.UnknownGameError as error:
         raise UsageError(str(error)) from None
-    if settings.remove_alive_bonus and game.alive_bonus == 0:
+    if settings.remove_alive_bonus > 0 and game.alive_bonus == 0:
         raise UsageError("%s pays no alive bonus (config.py knows one for pybullet's walkers only): drop "
                          "--remove_alive_bonus" % settings.game)
     try:
@@ -961,7 +974,7 @@ def run_job(rank, settings, game, evolution, policy, env, job, setup_s):
         policy.set_observation_normalization(evolution.observation_normalization())
         rewards, steps = model.simulate(policy, env, num_episode=job.num_episode, seed=job.seed,
                                         train_mode=training, max_len=job.max_len,
-                                        reward_offset=game.alive_bonus if training and settings.remove_alive_bonus
+                                        reward_offset=game.alive_bonus * settings.remove_alive_bonus if training
                                         else 0.0, observation_stats=observation_stats)
     except model.NonFiniteError:
         # A candidate that drives the physics to NaN is a bad candidate, not a broken run: it ranks last.

@@ -113,7 +113,7 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     settings = train.parse_settings([HOPPER, "-n", "2", "-t", "16"])
     recipe = config.TRAINING_RECIPES[HOPPER]
     assert (settings.optimizer, settings.hidden, settings.obs_norm, settings.remove_alive_bonus) == (
-        recipe["optimizer"], recipe["hidden"], True, True)
+        recipe["optimizer"], recipe["hidden"], True, 1.0)
     assert settings.update_rule == "clipup" and settings.run_name == "bullet_hopper-h0.pepg.1.32"
     given = train.parse_settings([HOPPER, "--obs_norm", "0", "--hidden", "64,32", "--learning_rate", "0.02"])
     assert (given.obs_norm, given.hidden, given.learning_rate, given.update_rule) == (False, "64,32", 0.02, "clipup")
@@ -130,6 +130,7 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
 
 @pytest.mark.parametrize("arguments, message", [
     (["cartpole_swingup", "--remove_alive_bonus"], "pays no alive bonus"),
+    (["bullet_hopper", "--remove_alive_bonus", "1.5"], "expected a fraction from 0 to 1"),
     (["cartpole_swingup", "--hidden", "64,x"], "expected layer sizes"),
     (["cartpole_swingup", "--hidden", "-3"], "expected layer sizes"),
     (["cartpole_swingup", "-o", "cma", "--update_rule", "clipup"], "applies to -o pepg and -o openes only"),
