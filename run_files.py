@@ -25,6 +25,7 @@ SUFFIXES = {
 
 
 TEMPORARY_PREFIX = ".tmp-"
+TEMPORARY_SUFFIX = ".partial"  # so a half-written file never matches `*.hist.json` or any pattern of finished ones
 
 
 class CheckpointError(RuntimeError):
@@ -47,7 +48,8 @@ def temporary_beside(path):
     """
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=directory, prefix=TEMPORARY_PREFIX, suffix="-" + os.path.basename(path))
+    handle, temporary = tempfile.mkstemp(dir=directory, prefix=TEMPORARY_PREFIX + os.path.basename(path) + "-",
+                                         suffix=TEMPORARY_SUFFIX)
     os.chmod(temporary, 0o666 & ~_current_umask())
     return handle, temporary
 
@@ -59,8 +61,9 @@ def remove_unfinished_writes(paths):
         basenames_by_directory.setdefault(os.path.dirname(os.path.abspath(path)), set()).add(os.path.basename(path))
     for directory, basenames in basenames_by_directory.items():
         for name in os.listdir(directory):
-            # .tmp-RANDOM-BASENAME, where mkstemp's RANDOM never holds a '-'
-            if name.startswith(TEMPORARY_PREFIX) and name[len(TEMPORARY_PREFIX):].partition("-")[2] in basenames:
+            # .tmp-BASENAME-RANDOM.partial, where mkstemp's RANDOM never holds a '-'
+            if name.startswith(TEMPORARY_PREFIX) and name.endswith(TEMPORARY_SUFFIX) and \
+                    name[len(TEMPORARY_PREFIX):-len(TEMPORARY_SUFFIX)].rpartition("-")[0] in basenames:
                 os.unlink(os.path.join(directory, name))
 
 

@@ -236,3 +236,14 @@ def test_conclude_traffic_grows_with_the_observation_not_the_network():
     stats.add_episode(np.ones((50, 28)))
     small = mpi_protocol.Conclude(3, np.zeros(32), None, -1, stats)
     assert len(pickle.dumps(small)) < 2000
+
+
+def test_snes_trains_over_mpi_the_same_for_every_layout(tmp_path):
+    histories = []
+    for index, layout in enumerate((["-n", "1", "-t", "8"], ["-n", "2", "-t", "4"])):
+        run_train(["cartpole_swingup", "-o", "snes", "--generations", "3", "--eval_steps", "2", "--eval_episodes", "2",
+                   "--obs_norm"] + layout, tmp_path / str(index))
+        histories.append(comparable(load(tmp_path / str(index), "cartpole_swingup.snes.1.8", ".hist.json")))
+    assert histories[0] == histories[1] and len(histories[0]) == 3
+    refused = run_train(["cartpole_swingup", "-o", "snes", "--sigma_decay", "0.99"], tmp_path, expect_status=2)
+    assert "does not apply to -o snes" in refused.stderr
