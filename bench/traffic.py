@@ -2,11 +2,14 @@
 
     python bench/traffic.py            # launches itself under mpiexec with 3 ranks (2 workers)
     python bench/traffic.py --sizes 10 1000 --generations 2
+    python bench/traffic.py --observation_size 28     # with observation normalisation (the ant's 28 values)
 
 It drives the trainer's own pieces (train.Evolution, train.plan_jobs, train.JobDispatcher and
 mpi_protocol.Channel) with a sphere fitness in place of rollouts, so the counts are the real
 pickled messages of a run: the Jobs a worker is handed and the Conclude that ends each
 generation. The one-off Start message (the optimizer's whole state) is reported separately.
+With --observation_size K each Result carries a worker's observation statistics of K values and
+each Conclude their sum, as in a run with --obs_norm; the bytes a worker sends are shown too.
 """
 
 import argparse
@@ -24,6 +27,7 @@ def parse_args():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 10000], help="parameter counts")
     parser.add_argument("--generations", type=int, default=5)
+    parser.add_argument("--observation_size", type=int, default=0, help="normalise observations of this size (0: off)")
     return parser.parse_args()
 
 
@@ -41,25 +45,25 @@ def master(channel, args):
     import mpi_protocol
     import train
 
-    print("%-8s %8s %14s %18s %16s" % ("optimizer", "params", "start bytes", "bytes/generation", "per parameter"))
+    print("%-8s %8s %14s %18s %16s %18s" % ("optimizer", "params", "start bytes", "bytes/generation", "per parameter",
+                                           "sent/generation"))
     worker_ranks = range(1, channel.size)
     for optimizer_name in train.OPTIMIZERS:
         for num_params in args.sizes:
             settings = settings_for(optimizer_name)
-            evolution = train.Evolution(es.make_optimizer(optimizer_name, num_params, POPSIZE, seed=1))
+            evolution = train.Evolution(es.make_optimizer(optimizer_name, num_params, POPSIZE, seed=1),
+                                        args.observation_size or None)
             for rank in worker_ranks:
                 channel.send(mpi_protocol.Start(settings, evolution), rank)
             dispatcher = train.JobDispatcher(channel, worker_ranks, settings.game)
             for _ in range(args.generations):
                 dispatcher.start(train.plan_jobs(settings, evolution), None)
-                results = dispatcher.finish(lambda: False)
-                fitness = np.empty(POPSIZE)
-                for result in results:
-                    fitness[result.index] = result.episode_rewards[0]
-                conclude = mpi_protocol.Conclude(evolution.generation, fitness, None, -1)
+                outcome = train.summarise(settings, dispatcher.finish(lambda: False))
+                conclude = mpi_protocol.Conclude(evolution.generation, outcome.fitness, None, -1,
+                                                 outcome.observation_stats)
                 for rank in worker_ranks:
                     channel.send(conclude, rank)
-                evolution.conclude(fitness, None, -1, False)
+                evolution.conclude(outcome.fitness, None, -1, False, outcome.observation_stats)
             counts = []
             for rank in worker_ranks:
                 channel.send(mpi_protocol.Stop("next"), rank)
@@ -68,37 +72,49 @@ def master(channel, args):
                 counts.append(message)
             start_bytes = float(np.mean([count[0] for count in counts]))
             per_generation = float(np.mean([count[1] for count in counts])) / args.generations
-            print("%-8s %8d %14.0f %18.0f %16.4f" % (optimizer_name, num_params, start_bytes, per_generation,
-                                                      per_generation / num_params), flush=True)
+            sent_per_generation = float(np.mean([count[2] for count in counts])) / args.generations
+            print("%-8s %8d %14.0f %18.0f %16.4f %18.0f" % (optimizer_name, num_params, start_bytes, per_generation,
+                                                            per_generation / num_params, sent_per_generation),
+                  flush=True)
     for rank in worker_ranks:
         channel.send(None, rank)
 
 
 def worker(channel, args):
+    import pickle
+
     import numpy as np
 
+    import model
     import mpi_protocol
-    import train
 
     while True:
         _, start = channel.receive(0)
         if start is None:
             return
         start_bytes = channel.bytes_received
+        bytes_sent = 0
         evolution = start.evolution
         while True:
             _, message = channel.receive(0)
             if isinstance(message, mpi_protocol.Stop):
                 break
             if isinstance(message, mpi_protocol.Conclude):
-                evolution.conclude(message.fitness, None, -1, False)
+                evolution.conclude(message.fitness, None, -1, False, message.observation_stats)
                 continue
             assert evolution.state_digest() == message.state_digest
             params = evolution.params_for(message)
             fitness = -float(np.sum((params - 0.5) ** 2))
-            channel.send(mpi_protocol.Result(message.generation, message.index, False, np.array([fitness]), 1, 0.0, 0.0), 0)
+            stats = None
+            if args.observation_size:
+                stats = model.ObservationStats(args.observation_size)
+                stats.add_episode(np.random.default_rng(message.index).normal(size=(100, args.observation_size)))
+            result = mpi_protocol.Result(message.generation, message.index, False, np.array([fitness]), 1, 0.0, 0.0,
+                                         stats)
+            bytes_sent += len(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
+            channel.send(result, 0)
         generation_bytes = channel.bytes_received - start_bytes
-        channel.send((start_bytes, generation_bytes), 0)
+        channel.send((start_bytes, generation_bytes, bytes_sent), 0)
         channel.bytes_received = 0
 
 

@@ -10,6 +10,9 @@ import subprocess
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import es  # noqa: E402
 
 
 def run_bench(script, *args, timeout=180):
@@ -24,15 +27,17 @@ def table_rows(output, first_column_pattern):
 
 
 def test_traffic_per_generation_does_not_grow_with_the_network():
-    rows = table_rows(run_bench("traffic.py", "--sizes", "10", "1000", "--generations", "2"),
-                      r"(cma|pepg|ses|openes|ga)\s")
-    by_optimizer = {}
-    for optimizer, params, start_bytes, per_generation, _ in rows:
-        by_optimizer.setdefault(optimizer, {})[int(params)] = (float(start_bytes), float(per_generation))
-    assert sorted(by_optimizer) == ["cma", "ga", "openes", "pepg", "ses"]
-    for optimizer, sizes in by_optimizer.items():
-        assert sizes[10][1] == sizes[1000][1] > 0, optimizer    # per generation: the same bytes
-        assert sizes[1000][0] > sizes[10][0], optimizer          # only the one-off start message grows
+    for observation_size in (0, 28):
+        rows = table_rows(run_bench("traffic.py", "--sizes", "10", "1000", "--generations", "2",
+                                    "--observation_size", str(observation_size)), r"(%s)\s" % "|".join(es.OPTIMIZER_NAMES))
+        by_optimizer = {}
+        for optimizer, params, start_bytes, per_generation, _, sent in rows:
+            by_optimizer.setdefault(optimizer, {})[int(params)] = (float(start_bytes), float(per_generation), float(sent))
+        assert sorted(by_optimizer) == sorted(es.OPTIMIZER_NAMES)
+        for optimizer, sizes in by_optimizer.items():
+            assert sizes[10][1] == sizes[1000][1] > 0, optimizer    # per generation: the same bytes
+            assert sizes[10][2] == sizes[1000][2] > 0, optimizer    # and the same bytes sent back
+            assert sizes[1000][0] > sizes[10][0], optimizer          # only the one-off start message grows
 
 
 def test_scaling_prints_both_layouts():
