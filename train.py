@@ -645,7 +645,7 @@ def summarise(settings, results):
     observation_stats = None
     for index in sorted(stats_by_candidate):  # a fixed order, so the sums are the same for every layout
         if observation_stats is None:
-            observation_stats = type(stats_by_candidate[index])(stats_by_candidate[index].total.size)
+            observation_stats = model_module().ObservationStats(stats_by_candidate[index].total.size)
         observation_stats.add(stats_by_candidate[index])
     return GenerationResults(
         fitness, int(train_steps.sum()), int(eval_steps), episode_cap,
