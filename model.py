@@ -520,7 +520,8 @@ class FrameWriter:
         self.path = path
         self.frame_count = 0
         self._offered = 0
-        handle, self._temporary = run_files.temporary_beside(path)
+        handle, self._temporary = run_files.temporary_beside(
+            path, run_files.TEMPORARY_SUFFIX + os.path.splitext(path)[1].lower())  # ffmpeg goes by the extension
         os.close(handle)
         self._is_gif = path.lower().endswith(".gif")
         if self._is_gif:

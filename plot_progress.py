@@ -158,6 +158,7 @@ def summary(run: Run) -> dict:
                        if "num_worker" in settings and "num_worker_trial" in settings else None),
         "param_count": run.meta.get("param_count"),
         "generations": run.generations,
+        "train_steps": int(run.history["train_steps_total"][-1]) if "train_steps_total" in run.history else None,
         "wall_time_min": run.wall_time_s / 60.0,
         "final_fitness_mean": float(run.history["fitness_mean"][-1]),
         "best_fitness_max": float(np.nanmax(run.history["fitness_max"])),

@@ -41,15 +41,18 @@ def run_paths(log_dir, name):
     return {role: os.path.join(log_dir, name + suffix) for role, suffix in SUFFIXES.items()}
 
 
-def temporary_beside(path):
+def temporary_beside(path, suffix=TEMPORARY_SUFFIX):
     """(open descriptor, name) of a new empty file in `path`'s directory, to be renamed onto `path`.
+
+    Its name is .tmp-BASENAME-RANDOM plus `suffix` (a writer that goes by the extension, such
+    as ffmpeg, needs the target's extension after it).
 
     Its mode follows the umask like any new file (mkstemp's 0600 would hide logs from other users).
     """
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     handle, temporary = tempfile.mkstemp(dir=directory, prefix=TEMPORARY_PREFIX + os.path.basename(path) + "-",
-                                         suffix=TEMPORARY_SUFFIX)
+                                         suffix=suffix)
     os.chmod(temporary, 0o666 & ~_current_umask())
     return handle, temporary
 

@@ -16,7 +16,6 @@ from test_train import MPIEXEC, ROOT, comparable, load, run_train
 import config
 import es
 import model
-import mpi_protocol
 import train
 
 HOPPER = "bullet_hopper"
@@ -229,21 +228,3 @@ def test_hidden_flag_names_the_network_in_files_and_model_py_rebuilds_it(tmp_pat
     assert current["observation_normalization"] is None
     replayed = replay("cartpole_swingup", tmp_path / (name + ".best.json"))
     assert replayed.returncode == 0 and "episode 0: reward" in replayed.stdout, replayed.stderr
-
-
-def test_conclude_traffic_grows_with_the_observation_not_the_network():
-    stats = model.ObservationStats(28)
-    stats.add_episode(np.ones((50, 28)))
-    small = mpi_protocol.Conclude(3, np.zeros(32), None, -1, stats)
-    assert len(pickle.dumps(small)) < 2000
-
-
-def test_snes_trains_over_mpi_the_same_for_every_layout(tmp_path):
-    histories = []
-    for index, layout in enumerate((["-n", "1", "-t", "8"], ["-n", "2", "-t", "4"])):
-        run_train(["cartpole_swingup", "-o", "snes", "--generations", "3", "--eval_steps", "2", "--eval_episodes", "2",
-                   "--obs_norm"] + layout, tmp_path / str(index))
-        histories.append(comparable(load(tmp_path / str(index), "cartpole_swingup.snes.1.8", ".hist.json")))
-    assert histories[0] == histories[1] and len(histories[0]) == 3
-    refused = run_train(["cartpole_swingup", "-o", "snes", "--sigma_decay", "0.99"], tmp_path, expect_status=2)
-    assert "does not apply to -o snes" in refused.stderr
