@@ -7,7 +7,9 @@ Times each episode a few times (the best counts) and alternates, so machine load
   replay     the raw unwrapped env stepped with the very actions simulate() took (same physics),
   random     the raw unwrapped env stepped with uniform random actions, same episode lengths.
 With --obs_norm, simulate works as a training worker with normalisation does: the policy reads
-normalised observations and every observation is gathered into the statistics.
+normalised observations (mean 0, std 1, so the actions and the physics stay the same) and every
+observation is gathered into the statistics; `plain` is simulate without either, alternated with
+it, so their ratio is what normalisation costs.
 The overhead is simulate vs replay; random actions change the physics' cost, so that ratio is
 shown too. Target: policy + wrappers cost at most 10% on top of raw env.step.
 """
@@ -62,6 +64,8 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     policy.set_model_params(policy.random_params(rng, stdev=0.1))
     gather = None
+    plain_policy = model.make_model(game)
+    plain_policy.set_model_params(policy.params)
     if args.obs_norm:
         gather = model.ObservationStats(game.input_size)
         policy.set_observation_normalization(model.ObservationNormalization(
@@ -74,6 +78,8 @@ def main(argv=None) -> int:
     action_low, action_high = raw_env.action_space.low, raw_env.action_space.high
 
     totals_s = {"simulate": 0.0, "replay": 0.0, "random": 0.0}
+    if args.obs_norm:
+        totals_s["plain"] = 0.0
     total_steps = 0
     for seed in range(args.episodes):
         recorder.actions.clear()
@@ -82,14 +88,17 @@ def main(argv=None) -> int:
         random_actions = rng.uniform(action_low, action_high, size=(len(policy_actions), len(action_low)))
         env_seed = model.episode_seed(seed, 0)
         # Alternate the order so a burst of load on the shared machine doesn't favour one side.
-        order = ["simulate", "replay", "random"] if seed % 2 == 0 else ["random", "replay", "simulate"]
+        order = ["simulate", "replay", "random"] + (["plain"] if args.obs_norm else [])
+        if seed % 2:
+            order.reverse()
         best_s = {kind: float("inf") for kind in order}
         for _ in range(args.repeats):
             for kind in order:
-                if kind == "simulate":
+                if kind in ("simulate", "plain"):
                     start_s = time.perf_counter()
-                    _, steps = model.simulate(policy, env, num_episode=1, seed=seed,
-                                              max_len=args.episode_len, observation_stats=gather)
+                    _, steps = model.simulate(policy if kind == "simulate" else plain_policy, env, num_episode=1,
+                                              seed=seed, max_len=args.episode_len,
+                                              observation_stats=gather if kind == "simulate" else None)
                     elapsed_s = time.perf_counter() - start_s
                     assert steps[0] == len(policy_actions), "simulate is not reproducible"
                 else:
@@ -116,6 +125,8 @@ def main(argv=None) -> int:
     print(f"ratio simulate / raw env.step (same actions): {replay_ratio:.3f} "
           f"(overhead {(replay_ratio - 1) * 100:+.1f}%, target <= +10%)")
     print(f"ratio simulate / raw env.step (random actions): {random_ratio:.3f}")
+    if args.obs_norm:
+        print(f"ratio normalised / plain simulate: {per_step_us['simulate'] / per_step_us['plain']:.3f}")
     with config.silenced_stdout():
         env.close()
         recorder.close()

@@ -51,6 +51,8 @@ def test_rollout_overhead_ratio_is_printed():
     output = run_bench("rollout.py", "--episodes", "1", "--episode_len", "30", "--repeats", "1")
     ratio = float(re.search(r"ratio simulate / raw env.step \(same actions\): ([0-9.]+)", output).group(1))
     assert 0.5 < ratio < 5
+    normalised = run_bench("rollout.py", "--episodes", "2", "--episode_len", "30", "--repeats", "1", "--obs_norm")
+    assert 0.2 < float(re.search(r"ratio normalised / plain simulate: ([0-9.]+)", normalised).group(1)) < 5
 
 
 def test_rastrigin_ranks_all_four_optimizers():
