@@ -122,7 +122,7 @@ class ObservationStats:
     statistics (and with them the whole run) are the same whatever the layout.
     """
 
-    MIN_VARIANCE = 1e-2  # a value that barely varies is scaled by at most 10, as OpenAI's and EvoTorch's do
+    MIN_VARIANCE = 1e-2  # a value that barely varies is scaled up at most tenfold
 
     def __init__(self, size: int):
         self.count = 0
