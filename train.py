@@ -680,8 +680,18 @@ class RunRecord:
         self.history_rows = []
         self.evaluation_rows = []
         self.elapsed_before_s = 0.0
-        self.train_steps_total = 0
+        self.train_steps_total = 0  # counted as generations conclude, a row ahead of history_rows while one is pending
         self.versions = package_versions()
+
+    def restore(self, saved):
+        """Take a checkpoint's rows; the training steps so far are the last row's total (0 for rows older than
+        that column)."""
+        self.history_rows = saved["history_rows"]
+        self.evaluation_rows = saved["evaluation_rows"]
+        self.elapsed_before_s = saved["elapsed_s"]
+        column = self.HISTORY_COLUMNS.index("train_steps_total")
+        last_row = self.history_rows[-1] if self.history_rows else ()
+        self.train_steps_total = last_row[column] if len(last_row) > column else 0
 
     def describe(self, evolution):
         return {
@@ -714,7 +724,7 @@ class RunRecord:
         """Checkpoint first: it alone restores a run, and every JSON can be rebuilt from it."""
         run_files.write_checkpoint(self.paths["checkpoint"], {
             "settings": dataclasses.asdict(self.settings), "evolution": evolution_pickle, "history_rows": self.history_rows,
-            "evaluation_rows": self.evaluation_rows, "elapsed_s": elapsed_s, "train_steps_total": self.train_steps_total})
+            "evaluation_rows": self.evaluation_rows, "elapsed_s": elapsed_s})
         meta = self.describe(evolution)
         network = config.network_of(self.game)
         run_files.write_json(self.paths["current"], {
@@ -791,10 +801,7 @@ def run_master(channel, settings, game, names_given=frozenset()):
             print(note, flush=True)
         record.settings = settings
         evolution = pickle.loads(saved["evolution"])
-        record.history_rows = saved["history_rows"]
-        record.evaluation_rows = saved["evaluation_rows"]
-        record.elapsed_before_s = saved["elapsed_s"]
-        record.train_steps_total = saved.get("train_steps_total", 0)
+        record.restore(saved)
         print("resuming %s after generation %d" % (settings.run_name, evolution.generation - 1), flush=True)
     else:
         evolution = new_evolution(settings, game)
