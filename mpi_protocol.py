@@ -1,14 +1,16 @@
 """What the master (rank 0) and the workers say to each other, and waiting without burning a core.
 
 Every rank keeps an identical replica of the optimizer (see train.Evolution), so candidates
-never travel: a Job names a candidate by index, a Result returns its fitness and step count,
-and a Conclude carries the generation's fitness vector so each replica applies the same update.
+never travel: a Job names a range of candidates by index (one, or several when episodes are
+short), a Result returns their rewards and step counts, and a Conclude carries the generation's
+fitness vector so each replica applies the same update.
 The bytes a worker receives per generation are O(popsize), whatever the number of parameters.
 Replicas agree bit for bit on one numpy/BLAS build; where machines differ, a worker whose
 candidates' digest disagrees with the master's gets the master's state (Resync) instead.
 
 MPI's blocking waits spin at 100% CPU; with more ranks than cores that steals time from the
-ranks doing rollouts, so every wait here polls, sleeping between looks (0.1 ms at first, backing off to 4 ms).
+ranks doing rollouts, so every wait here polls, sleeping between looks (PollPace: 0.1 ms at first,
+backing off by a quarter a look to 4 ms).
 """
 
 import pickle
@@ -25,23 +27,43 @@ UNREACHABLE_S = 3 * HEARTBEAT_S  # silent this long while it should speak: a ran
 ABORT_DRAIN_S = 0.5
 POLL_SLEEP_MIN_S = 0.0001
 POLL_SLEEP_MAX_S = 0.004  # bounds the latency a message can wait unseen
+POLL_SLEEP_GROWTH = 1.25
 
 
-def wait_for(look, between_looks=None):
-    """The first value other than None that `look()` returns, sleeping between empty looks (0.1 ms at
-    first, backing off to POLL_SLEEP_MAX_S); `between_looks()` runs before each sleep (it may raise).
+class PollPace:
+    """How long a rank sleeps between empty looks. Each empty look sleeps a quarter longer than the last,
+    up to POLL_SLEEP_MAX_S, so a message that comes waits unseen at most about a fifth of the time waited
+    (doubling would allow half), and a long wait looks only 250 times a second. A look that finds
+    something halves the sleep. One pace kept across the waits of a stream of messages (the master
+    gathering results) follows how often they come, rather than starting over at 0.1 ms after each:
+    a sleep costs about 20 microseconds of CPU here, a look that finds nothing under one."""
+
+    def __init__(self):
+        self.sleep_s = POLL_SLEEP_MIN_S
+
+    def found(self):
+        self.sleep_s = max(POLL_SLEEP_MIN_S, self.sleep_s / 2)
+
+    def sleep(self):
+        time.sleep(self.sleep_s)
+        self.sleep_s = min(POLL_SLEEP_MAX_S, self.sleep_s * POLL_SLEEP_GROWTH)
+
+
+def wait_for(look, between_looks=None, pace=None):
+    """The first value other than None that `look()` returns, sleeping between empty looks as `pace`
+    (a PollPace; a new one if None) says; `between_looks()` runs before each sleep (it may raise).
 
     The one way any rank waits: for a message, for its sends to leave, for workers to stop.
     """
-    idle_looks = 0
+    pace = PollPace() if pace is None else pace
     while True:
         found = look()
         if found is not None:
+            pace.found()
             return found
         if between_looks is not None:
             between_looks()
-        time.sleep(min(POLL_SLEEP_MAX_S, POLL_SLEEP_MIN_S * 2 ** min(idle_looks, 16)))
-        idle_looks += 1
+        pace.sleep()
 
 
 @dataclass
@@ -66,30 +88,45 @@ class Resync:
 
 @dataclass
 class Job:
-    """Evaluate candidate `index` of `generation` (or the distribution mean if `evaluation`).
+    """Evaluate `count` candidates of `generation`, from candidate `index` on (or, if `evaluation`, the
+    distribution mean on `count` evaluation episodes from episode `index` on).
 
+    Several candidates travel in one Job when episodes are short (train.JobDispatcher sizes them), so
+    the master's cost per candidate stays small; each candidate's episodes are seeded from the run
+    seed and its own index (train.candidate_seed), so how candidates are batched never changes a result.
     `state_digest` is the master's digest of the generation's candidates and mean: a worker whose
     replica disagrees asks to be resynchronised before it evaluates anything.
     """
     generation: int
     index: int
-    seed: int
+    count: int
     num_episode: int
     evaluation: bool
     max_len: int
     state_digest: str
 
+    def split(self, count):
+        """(the first `count` candidates as a Job, the rest as a Job or None)."""
+        if count >= self.count:
+            return self, None
+        return (Job(self.generation, self.index, count, self.num_episode, self.evaluation, self.max_len,
+                    self.state_digest),
+                Job(self.generation, self.index + count, self.count - count, self.num_episode, self.evaluation,
+                    self.max_len, self.state_digest))
+
 
 @dataclass
 class Result:
+    """A Job's outcome, candidate by candidate from `index` on (plain floats and ints: they unpickle
+    several times faster than arrays)."""
     generation: int
     index: int
     evaluation: bool
-    episode_rewards: tuple  # floats, one an episode (plain floats unpickle several times faster than an array)
-    steps: int
-    rollout_s: float
+    episode_rewards: tuple  # a tuple of floats per candidate, one an episode
+    steps: tuple  # each candidate's steps, its episodes together
+    rollout_s: float  # the whole job's
     setup_s: float  # from receiving the last Conclude to starting this job (replica update, waiting); else 0
-    observation_stats: Any = None  # model.ObservationStats of a training job's episodes, when normalising
+    observation_stats: Any = None  # each candidate's model.ObservationStats (training jobs, when normalising)
 
 
 @dataclass

@@ -124,12 +124,19 @@ def _current_umask():
 
 def json_safe(value):
     """`value` with numpy scalars and arrays made plain, and non-finite floats as None (strict JSON)."""
+    if type(value) is float:  # the commonest case first: a table is mostly floats
+        return value if math.isfinite(value) else None
     if isinstance(value, dict):
         return {str(key): json_safe(item) for key, item in value.items()}
     if isinstance(value, (list, tuple)):
         return [json_safe(item) for item in value]
     if hasattr(value, "tolist"):
-        return json_safe(value.tolist())
+        plain = value.tolist()
+        # A numeric array whose values are all finite is plain once listed (a parameter vector, every save).
+        kind = getattr(getattr(value, "dtype", None), "kind", None)
+        if kind in ("i", "u", "b") or (kind == "f" and all(map(math.isfinite, value.ravel().tolist()))):
+            return plain
+        return json_safe(plain)
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     return value

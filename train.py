@@ -57,12 +57,18 @@ OPTIMIZER_OPTION_SETTINGS = {"sigma_decay": "sigma_decay", "antithetic": "antith
                              "update_rule": "update_rule", "learning_rate": "learning_rate"}
 TRAIN_STREAM, EVAL_STREAM = 0, 1
 JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
+# Short episodes travel several to a message (JobDispatcher.batch_size): rank 0 spends about MESSAGE_COST_S of CPU
+# on a job of one candidate and its result (bench/master.py), and batches so that this is at most MASTER_LOAD_TARGET
+# of its time: 64 workers on 40 ms episodes get 4 candidates a message, 2 workers never more than one.
+MESSAGE_COST_S = 100e-6
+MASTER_LOAD_TARGET = 0.05
 STOP_GRACE_S = 10.0  # how long workers told to stop may take to finish the episode they are in
 SYNC_INTERVAL_S = 1.0  # how often the journal and checkpoint are synced to disk (a kill needs no sync; a power cut)
 SILENCE_CHECK_S = 0.25  # how often the master compares every worker's clocks with the timeouts
 MASTER_ABSENCE_S = 2.0  # a gap this long between the master's looks at its inbox: it was not running
 FAILURE_GRACE_S = 10.0  # how long a failed worker waits for the master to end the job before it does
 PERTURB_REPLICA_VARIABLE = "TRAIN_TEST_PERTURB_REPLICA_OF_RANK"  # tests: make one worker's replica drift
+BATCH_LIMIT_VARIABLE = "TRAIN_TEST_BATCH_LIMIT"  # tests: at most this many candidates a message
 
 
 class UsageError(Exception):
@@ -586,8 +592,9 @@ class Evolution:
             self._solutions = self.optimizer.ask()
         return self._solutions
 
-    def params_for(self, job):
-        return self.optimizer.current_param() if job.evaluation else self.candidates()[job.index]
+    def params_for(self, job, index):
+        """Candidate `index` of `job`'s generation, or the distribution mean for an evaluation."""
+        return self.optimizer.current_param() if job.evaluation else self.candidates()[index]
 
     def state_digest(self):
         """A digest of everything a job of this generation is built from: the candidates and the mean."""
@@ -644,24 +651,28 @@ def new_evolution(settings, game):
 
 
 def plan_jobs(settings, evolution):
-    """The jobs of the next generation: every candidate, then the mean's evaluation when due."""
+    """The jobs of the next generation: every candidate, then the mean's evaluation when due
+    (the dispatcher cuts them into as many messages as it needs)."""
     generation = evolution.generation
     digest = evolution.state_digest()
-    jobs = []
-    for index in range(settings.popsize):
-        seed_index = 0 if settings.common_seeds else index
-        jobs.append(mpi_protocol.Job(generation, index,
-                                     episode_job_seed(settings.seed_start, TRAIN_STREAM, generation, seed_index),
-                                     settings.num_episode, False, evolution.episode_cap, digest))
+    jobs = [mpi_protocol.Job(generation, 0, settings.popsize, settings.num_episode, False, evolution.episode_cap,
+                             digest)]
     if settings.eval_steps and generation % settings.eval_steps == settings.eval_steps - 1:
-        jobs.extend(evaluation_jobs(settings, generation, digest))
+        jobs.append(evaluation_job(settings, generation, digest))
     return jobs
 
 
-def evaluation_jobs(settings, generation, digest):
+def evaluation_job(settings, generation, digest):
     """--eval_episodes fresh episodes of the distribution mean, seeded by the generation it is evaluated at."""
-    return [mpi_protocol.Job(generation, episode, episode_job_seed(settings.seed_start, EVAL_STREAM, generation, episode),
-                             1, True, -1, digest) for episode in range(settings.eval_episodes)]
+    return mpi_protocol.Job(generation, 0, settings.eval_episodes, 1, True, -1, digest)
+
+
+def candidate_seed(settings, job, index):
+    """The seed of candidate (or evaluation episode) `index` of `job`: from the run seed, the stream, the
+    generation and the index only, so the batch it travels in and the worker that plays it never matter."""
+    if job.evaluation:
+        return episode_job_seed(settings.seed_start, EVAL_STREAM, job.generation, index)
+    return episode_job_seed(settings.seed_start, TRAIN_STREAM, job.generation, 0 if settings.common_seeds else index)
 
 
 INTERRUPTED = ("interrupted",)  # what a wait returns when a stop signal came first
@@ -684,7 +695,8 @@ class WorkersBusyError(RunEndingError):
 
 
 class JobDispatcher:
-    """Hands jobs to whichever worker is free, so one slow episode does not stall a generation.
+    """Hands jobs to whichever worker is free, so one slow episode does not stall a generation; when
+    episodes are short and workers many, a job is a range of candidates (batch_size).
 
     Two clocks watch a worker that holds jobs (None: no limit): `silence_timeout` runs while it
     sends nothing at all, not even the heartbeat it sends every second while it steps (its host
@@ -692,20 +704,24 @@ class JobDispatcher:
     result although it may be stepping (an episode that never ends). Either ends the run.
     """
 
-    def __init__(self, channel, worker_ranks, game_name, job_timeout=None, silence_timeout=None, hosts=None):
+    def __init__(self, channel, worker_ranks, settings, job_timeout=None, silence_timeout=None, hosts=None):
         self.channel = channel
-        self.game_name = game_name
+        self.settings = settings  # the run's: a message about a job names its candidates' episode seeds
         self.worker_ranks = list(worker_ranks)
         self.job_timeout = job_timeout
         self.silence_timeout = silence_timeout
         self.hosts = hosts or {}  # rank: host name
         self.waiting = collections.deque()
         self.results = []
-        self.expected = 0
+        self.expected = self.received = self.ungiven = 0  # candidates (or evaluation episodes) in all, back, not given
+        self.candidate_s = {}  # evaluation (True/False): seconds a candidate of that kind took, last measured
+        self.first_round_share = None
+        self.batch_limit = int(os.environ.get(BATCH_LIMIT_VARIABLE) or 2**62)  # the tests' one-candidate runs
+        self.poll_pace = mpi_protocol.PollPace()  # one for every wait for results, so it follows their rate
         self.generation_state = None
         self.resyncs = 0
-        self.batch = 0  # which start() a job came from: answers to an abandoned batch are dropped
-        self.held = {rank: collections.deque() for rank in self.worker_ranks}  # (batch, job) given, not yet answered
+        self.handout = 0  # which start() a job came from: answers to an abandoned handout are dropped
+        self.held = {rank: collections.deque() for rank in self.worker_ranks}  # (handout, job) given, not yet answered
         self.last_heard = {}  # rank: when it last answered, or was given work while it held none
         self.last_message = {}  # rank: when it last sent anything (a heartbeat too), or was given work while it held none
         self.last_sent = {rank: time.monotonic() for rank in self.worker_ranks}  # rank: when it was last sent anything
@@ -715,28 +731,49 @@ class JobDispatcher:
     def start(self, jobs, generation_state):
         """Hand out `jobs`; `generation_state` (pickled Evolution, before its ask) answers resync requests."""
         self.generation_state = generation_state
-        self.batch += 1
+        self.handout += 1
         self.waiting = collections.deque(jobs)
+        self.ungiven = self.expected = sum(job.count for job in jobs)
         self.results = []
-        self.expected = len(jobs)
+        self.received = 0
+        self.first_round_share = -(-self.ungiven // len(self.worker_ranks))  # every worker's first batch alike
         for _ in range(JOBS_AHEAD_PER_WORKER):
             for rank in self.worker_ranks:
                 self._give(rank)
+            self.first_round_share = None
+
+    def batch_size(self, job):
+        """How many candidates of `job` the next message carries: one until this kind of job's time per
+        candidate is known; then enough that handing them out keeps rank 0 busy at most MASTER_LOAD_TARGET
+        of the time (several when episodes are short and workers many), but never more than an even share of
+        the generation, or later of what is left to give, so every worker gets work and the tail stays short."""
+        candidate_s = self.candidate_s.get(job.evaluation)
+        if candidate_s is None:
+            return 1
+        workers = len(self.worker_ranks)
+        wanted = math.ceil(workers * MESSAGE_COST_S / (MASTER_LOAD_TARGET * max(candidate_s, 1e-9)))
+        share = self.first_round_share or -(-self.ungiven // workers)
+        return max(1, min(wanted, share, job.count, self.batch_limit))
 
     def _give(self, rank):
         if self.waiting and not self.unreachable(rank, time.monotonic()):
-            job = self.waiting.popleft()
+            job, rest = self.waiting[0].split(self.batch_size(self.waiting[0]))
+            if rest is None:
+                self.waiting.popleft()
+            else:
+                self.waiting[0] = rest
+            self.ungiven -= job.count
             if not self.held[rank]:
                 self.last_heard[rank] = self.last_message[rank] = time.monotonic()
-            self.held[rank].append((self.batch, job))
+            self.held[rank].append((self.handout, job))
             self.channel.send(job, rank)
             self.last_sent[rank] = time.monotonic()
 
     def finish(self, interrupted):
-        """Every job's Result, or None if `interrupted()` turned true first."""
-        while len(self.results) < self.expected:
+        """Every job's Results (a message per batch of candidates), or None if `interrupted()` turned true first."""
+        while self.received < self.expected:
             arrived = mpi_protocol.wait_for(lambda: INTERRUPTED if interrupted() else self.channel.poll(),
-                                            self._check_silence)
+                                            self._check_silence, self.poll_pace)
             if arrived is INTERRUPTED:
                 return None
             rank, message = arrived
@@ -752,9 +789,11 @@ class JobDispatcher:
                 self.channel.send(mpi_protocol.Resync(message.generation, self.generation_state), rank)
                 self.resyncs += 1
                 continue
-            batch, _ = self.held[rank].popleft()  # a worker answers its jobs in the order given
-            if batch == self.batch:  # else the answer to a job of a batch interrupted() abandoned
+            handout, _ = self.held[rank].popleft()  # a worker answers its jobs in the order given
+            if handout == self.handout:  # else the answer to a job of a handout interrupted() abandoned
                 self.results.append(message)
+                self.received += len(message.episode_rewards)
+                self.candidate_s[message.evaluation] = message.rollout_s / max(1, len(message.episode_rewards))
             self._give(rank)
         return self.results
 
@@ -802,7 +841,7 @@ class JobDispatcher:
                 raise WorkerSilentError(
                     "rank %d has returned nothing for %.0f s in %s (%s): %s (raise --job_timeout if its episodes "
                     "take that long)" % (
-                        rank, now - self.last_heard[rank], describe_job(self.game_name, held[0][1]),
+                        rank, now - self.last_heard[rank], describe_job(self.settings, held[0][1]),
                         "its heartbeat says it still steps" if stepping else "not even its heartbeat",
                         "its episode may never end" if stepping else "its environment may hang"))
 
@@ -837,17 +876,19 @@ class GenerationResults:
 
 def summarise(settings, results):
     """Fitness per candidate, the evaluation and the observation statistics from a generation's results."""
-    fitness = np.empty(settings.popsize)
+    episode_rewards = np.empty((settings.popsize, settings.num_episode))
     train_steps = np.zeros(settings.popsize, dtype=np.int64)
     stats_by_candidate = {}
     for result in results:
         if result.evaluation:
             continue
-        rewards = result.episode_rewards
-        fitness[result.index] = np.min(rewards) if settings.batch_mode == "min" else np.mean(rewards)
-        train_steps[result.index] = result.steps
+        end = result.index + len(result.episode_rewards)
+        episode_rewards[result.index:end] = result.episode_rewards
+        train_steps[result.index:end] = result.steps
         if result.observation_stats is not None:
-            stats_by_candidate[result.index] = result.observation_stats
+            stats_by_candidate.update(enumerate(result.observation_stats, result.index))
+    # Row by row, as np.mean and np.min of each candidate's own rewards would give.
+    fitness = episode_rewards.min(axis=1) if settings.batch_mode == "min" else episode_rewards.mean(axis=1)
     if not np.isfinite(fitness).any():
         print("warning: every candidate of this generation gave non-finite rewards; the distribution is left as "
               "it was", file=sys.stderr, flush=True)
@@ -861,13 +902,17 @@ def summarise(settings, results):
         if observation_stats is None:
             observation_stats = model_module().ObservationStats(stats_by_candidate[index].total.size)
         observation_stats.add(stats_by_candidate[index])
-    return GenerationResults(fitness, int(train_steps.sum()), sum(result.steps for result in results if result.evaluation),
-                             episode_cap, evaluation_rewards(results), observation_stats)
+    eval_steps = sum(sum(result.steps) for result in results if result.evaluation)
+    return GenerationResults(fitness, int(train_steps.sum()), eval_steps, episode_cap, evaluation_rewards(results),
+                             observation_stats)
 
 
 def evaluation_rewards(results):
     """The evaluation episodes' rewards by episode index (whatever order they arrived in), or None if none."""
-    rewards = {result.index: result.episode_rewards[0] for result in results if result.evaluation}
+    rewards = {}
+    for result in results:
+        if result.evaluation:
+            rewards.update(enumerate((episode[0] for episode in result.episode_rewards), result.index))
     return np.array([rewards[index] for index in sorted(rewards)]) if rewards else None
 
 
@@ -908,13 +953,16 @@ class RunRecord:
         # How many rows .hist.json and .log.json hold: rewriting a whole table every generation would cost
         # O(run length) a generation, so .hist.json is rewritten once 2% more rows have come (and at the stop).
         self.rows_written = {"history": 0, "evaluations": 0}
+        self.row_texts = {"history": [], "evaluations": []}  # (row, its positional JSON) of the rows made JSON so far
         self.best_written = None  # (score, generation) of the .best.json on disk
+        self.current_written = None  # the generation of the NAME.json on disk
         self.saved_evolution = None  # the pickled Evolution of the last save
         self.saved_generations = 0  # generations the checkpoint on disk holds
         self.resumed_at = []  # the generation each resume (by hand or --restarts) started from
         self.synced_at = -math.inf  # when the journal and checkpoint were last synced to disk
         self.aside_directory = os.path.join(settings.log_dir, settings.run_name + ".replaced")  # --fresh
         self.versions = package_versions()
+        self._settings_dict = (None, None, None)  # (the Settings, it as a dict, the game as a dict)
 
     def replaceable_places(self):
         """Every file the run writes, each with its name in the directory --fresh sets the old ones aside in."""
@@ -945,12 +993,19 @@ class RunRecord:
         self.best_at_stop = saved.get("best_at_stop")
         self.train_steps_total = (self.history_rows[-1]["train_steps_total"] or 0) if self.history_rows else 0
 
+    def settings_dict(self):
+        """The run's settings as a dict, built once per Settings (every save writes them twice)."""
+        if self._settings_dict[0] is not self.settings:
+            self._settings_dict = (self.settings, dataclasses.asdict(self.settings), dataclasses.asdict(self.game))
+        return self._settings_dict[1]
+
     def describe(self, evolution):
+        settings = self.settings_dict()
         return {
             "run": self.settings.run_name,
-            "game": dataclasses.asdict(self.game),
+            "game": self._settings_dict[2],
             "param_count": self.game.param_count,
-            "settings": dataclasses.asdict(self.settings),
+            "settings": settings,
             "generations_completed": evolution.generation,
             "resumed_at": list(self.resumed_at),
             "versions": self.versions,
@@ -1029,17 +1084,14 @@ class RunRecord:
             run_files.sync_file(self.paths["journal"])
             self.synced_at = time.monotonic()
         run_files.write_checkpoint(self.paths["checkpoint"], sync=sync, checkpoint={
-            "settings": dataclasses.asdict(self.settings), "evolution": evolution_pickle,
+            "settings": self.settings_dict(), "evolution": evolution_pickle,
             "rows": {"history": len(self.history_rows), "evaluations": len(self.evaluation_rows)},
             "elapsed_s": elapsed_s, "best_at_stop": self.best_at_stop, "resumed_at": self.resumed_at})
         self.saved_generations = evolution.generation
         meta = self.describe(evolution)
         network = config.network_of(self.game)
         # The JSON files are rebuilt from the checkpoint and journal by any save: none of them is synced.
-        run_files.write_json(self.paths["current"], sync=False, document={
-            "meta": meta, "params": evolution.optimizer.current_param(), "generation": evolution.generation,
-            "network": network, "observation_normalization": normalization_json(evolution.observation_normalization()),
-            "note": "params is the distribution mean after generation %d" % (evolution.generation - 1)})
+        self.write_current(evolution, meta)
         best = self.best(evolution)
         if best is not None and (best[0], best[2]) != self.best_written:
             score, params, generation, normalization = best
@@ -1051,6 +1103,18 @@ class RunRecord:
                         "around)" % (self.settings.eval_episodes, generation)})
         self.write_tables(evolution, meta, everything=False)
 
+    def write_current(self, evolution, meta=None):
+        """NAME.json, the mean the last save holds, unless it is the one on disk: after every generation, so a
+        run killed at any moment leaves the mean its checkpoint holds (the launcher's message names this file)."""
+        if self.current_written == evolution.generation:
+            return
+        run_files.write_json(self.paths["current"], sync=False, document={
+            "meta": meta or self.describe(evolution), "params": evolution.optimizer.current_param(),
+            "generation": evolution.generation, "network": config.network_of(self.game),
+            "observation_normalization": normalization_json(evolution.observation_normalization()),
+            "note": "params is the distribution mean after generation %d" % (evolution.generation - 1)})
+        self.current_written = evolution.generation
+
     def write_tables(self, evolution, meta=None, everything=True):
         """.hist.json and .log.json: when they lack a row (`everything`), else when enough new rows have come."""
         meta = meta or self.describe(evolution)
@@ -1058,8 +1122,14 @@ class RunRecord:
                 ("history", self.HISTORY_COLUMNS, self.history_rows, max(1, len(self.history_rows) // 50)),
                 ("evaluations", self.EVALUATION_COLUMNS, self.evaluation_rows, 1)):
             if len(rows) - self.rows_written[role] >= (1 if everything else due) or not os.path.exists(self.paths[role]):
-                run_files.write_json(self.paths[role], {"meta": meta, "columns": columns,
-                                                        "rows": positional_rows(columns, rows)}, sync=False)
+                texts = self.row_texts[role]
+                if len(texts) > len(rows) or (texts and texts[-1][0] is not rows[len(texts) - 1]):
+                    texts.clear()  # the rows were replaced (a resume): their texts are made again
+                texts.extend((row, run_files.json_line(positional_rows(columns, [row])[0])) for row in rows[len(texts):])
+                # Each row is made JSON once, so a rewrite costs a join, not the serialising of every row.
+                run_files.write_atomically(self.paths[role], ('{"meta":%s,"columns":%s,"rows":[%s]}' % (
+                    run_files.json_line(meta), run_files.json_line(list(columns)),
+                    ",".join(text for _, text in texts))).encode("utf-8"), sync=False)
                 self.rows_written[role] = len(rows)
 
 
@@ -1125,7 +1195,7 @@ def run_master(channel, settings, game, names_given=frozenset(), hosts=None):
              len(worker_ranks), settings.num_episode, settings.log_dir), flush=True)
     record.open_sinks(settings.logger)
     try:
-        dispatcher = JobDispatcher(channel, worker_ranks, settings.game, settings.job_timeout or None,
+        dispatcher = JobDispatcher(channel, worker_ranks, settings, settings.job_timeout or None,
                                    settings.silence_timeout or None, hosts)
         try:
             reason = run_generations(channel, settings, record, evolution, dispatcher, interrupted)
@@ -1276,7 +1346,7 @@ def evaluate_at_stop(settings, record, evolution, dispatcher, interrupted):
     print("evaluating the mean over %d fresh episodes before stopping (Ctrl-C again skips this)"
           % settings.eval_episodes, flush=True)
     started_at = time.monotonic()
-    dispatcher.start(evaluation_jobs(settings, evolution.generation, evolution.state_digest()), state)
+    dispatcher.start([evaluation_job(settings, evolution.generation, evolution.state_digest())], state)
     results = dispatcher.finish(lambda: len(interrupted) > signals_before)
     if results is None:
         print("skipped the evaluation at the stop", flush=True)
@@ -1380,43 +1450,55 @@ def resynchronise(channel, job, inbox):
 
 
 def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbeat=None):
-    """One job's episodes. Training episodes gather observation statistics and, with
-    --remove_alive_bonus, score without the alive bonus; evaluations score the env's own reward.
-    `heartbeat` is called after every step (it tells the master this rank is alive)."""
+    """The episodes of a job's candidates, one after another. Training episodes gather observation
+    statistics and, with --remove_alive_bonus, score without the alive bonus; evaluations score the
+    env's own reward. `heartbeat` is called after every step (it tells the master this rank is alive)."""
     import model
 
     started_at = time.perf_counter()
     training = not job.evaluation
-    observation_stats = model.ObservationStats(game.input_size) if training and settings.obs_norm else None
-    try:
-        policy.set_model_params(evolution.params_for(job))
-        policy.set_observation_normalization(evolution.observation_normalization())
-        rewards, steps = model.simulate(policy, env, num_episode=job.num_episode, seed=job.seed,
-                                        train_mode=training, max_len=job.max_len,
-                                        reward_offset=game.alive_bonus * settings.remove_alive_bonus if training
-                                        else 0.0, observation_stats=observation_stats, step_callback=heartbeat)
-    except model.NonFiniteError:
-        # A candidate that drives the physics to NaN is a bad candidate, not a broken run: it ranks last.
-        rewards, steps, observation_stats = [math.nan] * job.num_episode, [0], None
-    except Exception as error:
-        raise RolloutError("rank %d failed in %s: %s: %s"
-                           % (rank, describe_job(settings.game, job), type(error).__name__, error)) from error
-    return mpi_protocol.Result(job.generation, job.index, job.evaluation, tuple(float(reward) for reward in rewards),
-                               int(np.sum(steps)), time.perf_counter() - started_at, setup_s, observation_stats)
+    policy.set_observation_normalization(evolution.observation_normalization())
+    rewards, steps, stats = [], [], []
+    for index in range(job.index, job.index + job.count):
+        observation_stats = model.ObservationStats(game.input_size) if training and settings.obs_norm else None
+        try:
+            policy.set_model_params(evolution.params_for(job, index))
+            episode_rewards, episode_steps = model.simulate(
+                policy, env, num_episode=job.num_episode, seed=candidate_seed(settings, job, index),
+                train_mode=training, max_len=job.max_len,
+                reward_offset=game.alive_bonus * settings.remove_alive_bonus if training else 0.0,
+                observation_stats=observation_stats, step_callback=heartbeat)
+        except model.NonFiniteError:
+            # A candidate that drives the physics to NaN is a bad candidate, not a broken run: it ranks last.
+            episode_rewards, episode_steps, observation_stats = [math.nan] * job.num_episode, [0], None
+        except Exception as error:
+            raise RolloutError("rank %d failed in %s: %s: %s" % (
+                rank, describe_job(settings, dataclasses.replace(job, index=index, count=1)), type(error).__name__,
+                error)) from error
+        rewards.append(tuple(float(reward) for reward in episode_rewards))
+        steps.append(int(sum(episode_steps)))
+        stats.append(observation_stats)
+    return mpi_protocol.Result(job.generation, job.index, job.evaluation, tuple(rewards), tuple(steps),
+                               time.perf_counter() - started_at, setup_s,
+                               tuple(stats) if training and settings.obs_norm else None)
 
 
 class RolloutError(RuntimeError):
     """An environment or policy failed on a worker; the message names rank, game and seed."""
 
 
-def describe_job(game_name, job):
-    """`bullet_ant, generation 4, candidate 7, episode seed 123`: what a failure message names."""
+def describe_job(settings, job):
+    """`bullet_ant, generation 4, candidate 7, episode seed 123` (`candidates 4-7, episode seeds ...` for a
+    batch): what a failure message names."""
     with config.silenced_stdout(descriptors=(2,)):  # pybullet's banner, should model load it first here
         import model
-    seeds = ", ".join(str(model.episode_seed(job.seed, episode)) for episode in range(job.num_episode))
-    return "%s, generation %d, %s %d, episode seed%s %s" % (
-        game_name, job.generation, "evaluation episode" if job.evaluation else "candidate", job.index,
-        "s" if job.num_episode > 1 else "", seeds)
+    seeds = [model.episode_seed(candidate_seed(settings, job, index), episode)
+             for index in range(job.index, job.index + job.count) for episode in range(job.num_episode)]
+    kind = "evaluation episode" if job.evaluation else "candidate"
+    which = ("%s %d" % (kind, job.index) if job.count == 1 else
+             "%ss %d-%d" % (kind, job.index, job.index + job.count - 1))
+    return "%s, generation %d, %s, episode seed%s %s" % (settings.game, job.generation, which,
+                                                          "s" if len(seeds) > 1 else "", ", ".join(map(str, seeds)))
 
 
 # --------------------------------------------------------------------------- entry

@@ -55,7 +55,7 @@ def master(channel, args):
                                         args.observation_size or None)
             for rank in worker_ranks:
                 channel.send(mpi_protocol.Start(settings, evolution), rank)
-            dispatcher = train.JobDispatcher(channel, worker_ranks, settings.game)
+            dispatcher = train.JobDispatcher(channel, worker_ranks, settings)
             for _ in range(args.generations):
                 dispatcher.start(train.plan_jobs(settings, evolution), None)
                 outcome = train.summarise(settings, dispatcher.finish(lambda: False))
@@ -78,6 +78,7 @@ def master(channel, args):
                   flush=True)
     for rank in worker_ranks:
         channel.send(None, rank)
+    channel.flush()
 
 
 def worker(channel, args):
@@ -91,6 +92,7 @@ def worker(channel, args):
     while True:
         _, start = channel.receive(0)
         if start is None:
+            channel.flush()
             return
         start_bytes = channel.bytes_received
         bytes_sent = 0
@@ -99,18 +101,22 @@ def worker(channel, args):
             _, message = channel.receive(0)
             if isinstance(message, mpi_protocol.Stop):
                 break
+            if isinstance(message, mpi_protocol.Heartbeat):  # the master's "I am here" to a waiting worker:
+                channel.bytes_received -= len(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))  # not counted
+                continue
             if isinstance(message, mpi_protocol.Conclude):
                 evolution.conclude(message.fitness, None, -1, False, message.observation_stats)
                 continue
             assert evolution.state_digest() == message.state_digest
-            params = evolution.params_for(message)
-            fitness = -float(np.sum((params - 0.5) ** 2))
-            stats = None
-            if args.observation_size:
-                stats = model.ObservationStats(args.observation_size)
-                stats.add_episode(np.random.default_rng(message.index).normal(size=(100, args.observation_size)))
-            result = mpi_protocol.Result(message.generation, message.index, False, np.array([fitness]), 1, 0.0, 0.0,
-                                         stats)
+            fitness, stats = [], []
+            for index in range(message.index, message.index + message.count):
+                params = evolution.params_for(message, index)
+                fitness.append((-float(np.sum((params - 0.5) ** 2)),))
+                if args.observation_size:
+                    stats.append(model.ObservationStats(args.observation_size))
+                    stats[-1].add_episode(np.random.default_rng(index).normal(size=(100, args.observation_size)))
+            result = mpi_protocol.Result(message.generation, message.index, False, tuple(fitness),
+                                         (1,) * message.count, 0.0, 0.0, tuple(stats) if stats else None)
             bytes_sent += len(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
             channel.send(result, 0)
         generation_bytes = channel.bytes_received - start_bytes

@@ -47,6 +47,44 @@ def test_history_does_not_depend_on_the_layout(tmp_path):
     assert len(histories[0]) == 3
 
 
+def test_candidates_batched_in_messages_give_the_history_of_one_a_message(tmp_path, monkeypatch):
+    # CartPole's untrained episodes last a few milliseconds, so 2 workers get several candidates a message;
+    # observation statistics travel per candidate inside the batch and are summed in candidate order.
+    arguments = ["CartPole-v1", "-o", "pepg", "-n", "2", "-t", "8", "--generations", "4", "--obs_norm",
+                 "-e", "2", "--eval_steps", "2", "--eval_episodes", "5"]
+    run_train(arguments, tmp_path / "batched")
+    monkeypatch.setenv("TRAIN_TEST_BATCH_LIMIT", "1")
+    run_train(arguments, tmp_path / "single")
+    name = "CartPole-v1.pepg.2.16"
+    for suffix in (".hist.json", ".log.json"):
+        assert comparable(load(tmp_path / "batched", name, suffix)) == comparable(load(tmp_path / "single", name, suffix))
+    batched, single = load(tmp_path / "batched", name, ".json"), load(tmp_path / "single", name, ".json")
+    assert batched["params"] == single["params"]
+    assert batched["observation_normalization"] == single["observation_normalization"] is not None
+
+
+def test_a_message_carries_several_candidates_only_when_episodes_are_short():
+    import mpi_protocol
+    import train
+
+    settings = train.parse_settings([GAME, "-n", "64", "-t", "4"])
+
+    def first_batches(workers, candidate_s):
+        dispatcher = train.JobDispatcher(None, range(1, workers + 1), settings)
+        dispatcher.candidate_s[False] = candidate_s
+        dispatcher.ungiven = settings.popsize
+        dispatcher.first_round_share = -(-settings.popsize // workers)
+        job = mpi_protocol.Job(0, 0, settings.popsize, 1, False, -1, "digest")
+        return dispatcher.batch_size(job)
+
+    assert first_batches(64, 0.04) == 4  # 64 workers, 40 ms episodes: an even share of the generation at once
+    assert first_batches(64, 1.0) == 1  # long episodes: one candidate a message, the load is balanced by demand
+    assert first_batches(2, 0.02) == 1  # 2 workers: rank 0 is idle anyway
+    assert first_batches(2, 1e-5) == 128  # trivial episodes: the whole share in one message
+    dispatcher = train.JobDispatcher(None, range(1, 65), settings)
+    assert dispatcher.batch_size(mpi_protocol.Job(0, 0, 256, 1, False, -1, "digest")) == 1  # nothing measured yet
+
+
 def test_a_drifting_replica_is_resynchronised_and_changes_nothing(tmp_path, monkeypatch):
     arguments = [GAME, "-o", "cma", "-n", "2", "-t", "4", "--generations", "3", "-s", "5"] + QUICK
     run_train(arguments, tmp_path / "plain")
@@ -102,8 +140,11 @@ def test_evaluations_ignore_arrival_order_and_a_nan_one_is_never_the_best():
 
     settings = train.parse_settings([GAME, "-n", "1", "-t", "2"])
     rewards = np.random.default_rng(0).normal(100.0, 30.0, 32)
-    results = [mpi_protocol.Result(0, index, False, np.array([1.0]), 10, 0.0, 0.0) for index in range(2)]
-    results += [mpi_protocol.Result(0, index, True, np.array([rewards[index]]), 10, 0.0, 0.0) for index in range(32)]
+    results = [mpi_protocol.Result(0, index, False, ((1.0,),), (10,), 0.0, 0.0) for index in range(2)]
+    # Evaluation episodes singly and in batches, as the dispatcher may send them.
+    results += [mpi_protocol.Result(0, index, True, ((rewards[index],),), (10,), 0.0, 0.0) for index in range(16)]
+    results += [mpi_protocol.Result(0, first, True, tuple((rewards[index],) for index in range(first, first + 4)),
+                                    (10,) * 4, 0.0, 0.0) for first in range(16, 32, 4)]
     scores = set()
     for seed in range(50):
         order = np.random.default_rng(seed).permutation(len(results))
