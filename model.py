@@ -358,8 +358,8 @@ def policy_noise_rng(seed: int, episode: int) -> np.random.Generator:
 
 def simulate(model: Model, env, num_episode: int = 1, seed: int = 0, train_mode: bool = True,
              max_len: int = -1, step_callback: Callable[[], None] | None = None,
-             reward_offset: float = 0.0, observation_stats: ObservationStats | None = None
-             ) -> tuple[list[float], list[int]]:
+             reward_offset: float = 0.0, observation_stats: ObservationStats | None = None,
+             fall_penalty: float = 0.0, progress_weight: float = 1.0) -> tuple[list[float], list[int]]:
     """Run episodes; return each one's total reward and step count.
 
     Episode i resets with seed episode_seed(seed, i) and draws policy noise from
@@ -367,9 +367,13 @@ def simulate(model: Model, env, num_episode: int = 1, seed: int = 0, train_mode:
     False plays the mean action. max_len > 0 caps an episode's steps. step_callback, if given,
     is called after every reset and step (to render or record).
     reward_offset is subtracted from every step's reward (training without the alive bonus);
-    observation_stats, if given, gathers every observation the policy was shown.
+    fall_penalty is subtracted once from an episode the env terminates (a walker's fall, not a
+    truncation or the max_len cap); progress_weight reweighs the progress term of a pybullet
+    walker's reward (its env's `rewards[1]`); observation_stats, if given, gathers every
+    observation the policy was shown.
     """
     rewards, steps = [], []
+    walker = env.unwrapped if progress_weight != 1.0 else None
     for episode in range(num_episode):
         env_seed = episode_seed(seed, episode)
         rng = policy_noise_rng(seed, episode)
@@ -390,6 +394,10 @@ def simulate(model: Model, env, num_episode: int = 1, seed: int = 0, train_mode:
             if not (math.isfinite(reward) and np.isfinite(obs).all()):
                 _check_finite(obs, reward, env, episode, env_seed, t)
             total_reward += reward - reward_offset
+            if walker is not None:
+                total_reward += (progress_weight - 1.0) * float(walker.rewards[1])
+            if terminated and fall_penalty:
+                total_reward -= fall_penalty
             if step_callback is not None:
                 step_callback()
             if terminated or truncated or t == max_len:

@@ -115,6 +115,14 @@ class Settings:
         "type": "fraction", "nargs": "?", "const": 1.0, "metavar": "FRACTION",
         "help": "train without the per-step alive bonus of pybullet's walkers (a bare flag: all of it; 0.5: half); "
                 "evaluations keep the env's reward"})
+    train_max_steps: Optional[int] = dataclasses.field(default=None, metadata={
+        "help": "cap training episodes at this many steps (evaluations and replays play the env's whole episode)"})
+    fall_penalty: float = dataclasses.field(default=0.0, metadata={
+        "help": "subtract this once from a training episode the env ends (a walker's fall), not from one "
+                "truncated or capped; evaluations keep the env's reward"})
+    progress_weight: float = dataclasses.field(default=1.0, metadata={
+        "help": "weigh the progress term of pybullet's walkers' reward by this in training (1: the env's own); "
+                "evaluations keep the env's reward"})
     update_rule: Optional[str] = dataclasses.field(default=None, metadata={
         "choices": tuple(es.UPDATE_RULES), "help": "how pepg and openes move the mean: adam (default), sgd, clipup"})
     learning_rate: Optional[float] = dataclasses.field(default=None, metadata={
@@ -320,6 +328,8 @@ COUNT_LIMITS = {"num_worker": 100_000, "num_worker_trial": 100_000, "num_episode
 SIGMA_INIT_RANGE = (1e-8, 1e4)
 LEARNING_RATE_RANGE = (1e-9, 1e3)
 WEIGHT_DECAY_MAX = 1e3
+SHAPING_LIMIT = 1e6  # --fall_penalty
+PROGRESS_WEIGHT_MAX = 1e3
 SECONDS_LIMIT = 10**9  # about 30 years: --time_limit, --job_timeout
 RANK_MEMORY_BYTES = 150 << 20  # what one rank takes, roughly (a bullet_ant worker measured 136 MiB resident here)
 
@@ -429,6 +439,16 @@ def check_values(settings):
     if settings.remove_alive_bonus > 0 and game.alive_bonus == 0:
         raise UsageError("%s pays no alive bonus (config.py knows one for pybullet's walkers only): drop "
                          "--remove_alive_bonus" % settings.game)
+    if settings.train_max_steps is not None and not 1 <= settings.train_max_steps <= COUNT_LIMITS["steps"]:
+        raise UsageError("--train_max_steps must be at least 1 step, got %d" % settings.train_max_steps)
+    if not (math.isfinite(settings.fall_penalty) and abs(settings.fall_penalty) <= SHAPING_LIMIT):
+        raise UsageError("--fall_penalty must be a finite number from -%g to %g, got %s"
+                         % (SHAPING_LIMIT, SHAPING_LIMIT, settings.fall_penalty))
+    if not (math.isfinite(settings.progress_weight) and 0 <= settings.progress_weight <= PROGRESS_WEIGHT_MAX):
+        raise UsageError("--progress_weight must be from 0 to %g, got %s" % (PROGRESS_WEIGHT_MAX, settings.progress_weight))
+    if settings.progress_weight != 1.0 and game.alive_bonus == 0:
+        raise UsageError("%s is not one of pybullet's walkers, whose reward has a progress term: drop "
+                         "--progress_weight" % settings.game)
     # ask() builds the population (popsize x parameters doubles) a few times over: refuse what cannot fit.
     population_bytes = 4 * 8 * settings.popsize * game.param_count
     if population_bytes > machine_memory_bytes() // 2:
@@ -1451,13 +1471,19 @@ def resynchronise(channel, job, inbox):
 
 def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbeat=None):
     """The episodes of a job's candidates, one after another. Training episodes gather observation
-    statistics and, with --remove_alive_bonus, score without the alive bonus; evaluations score the
-    env's own reward. `heartbeat` is called after every step (it tells the master this rank is alive)."""
+    statistics and score the shaped reward (--remove_alive_bonus, --fall_penalty, --progress_weight,
+    capped at --train_max_steps); evaluations score the env's own reward over its whole episode. `heartbeat` is called after every step (it tells the master this rank is alive)."""
     import model
 
     started_at = time.perf_counter()
     training = not job.evaluation
     policy.set_observation_normalization(evolution.observation_normalization())
+    max_len, shaping = job.max_len, {}
+    if training:  # what is done to a reward before it becomes fitness: here, and in model.simulate
+        shaping = {"reward_offset": game.alive_bonus * settings.remove_alive_bonus,
+                   "fall_penalty": settings.fall_penalty, "progress_weight": settings.progress_weight}
+        if settings.train_max_steps:
+            max_len = settings.train_max_steps if max_len <= 0 else min(max_len, settings.train_max_steps)
     rewards, steps, stats = [], [], []
     for index in range(job.index, job.index + job.count):
         observation_stats = model.ObservationStats(game.input_size) if training and settings.obs_norm else None
@@ -1465,9 +1491,8 @@ def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbea
             policy.set_model_params(evolution.params_for(job, index))
             episode_rewards, episode_steps = model.simulate(
                 policy, env, num_episode=job.num_episode, seed=candidate_seed(settings, job, index),
-                train_mode=training, max_len=job.max_len,
-                reward_offset=game.alive_bonus * settings.remove_alive_bonus if training else 0.0,
-                observation_stats=observation_stats, step_callback=heartbeat)
+                train_mode=training, max_len=max_len, observation_stats=observation_stats, step_callback=heartbeat,
+                **shaping)
         except model.NonFiniteError:
             # A candidate that drives the physics to NaN is a bad candidate, not a broken run: it ranks last.
             episode_rewards, episode_steps, observation_stats = [math.nan] * job.num_episode, [0], None

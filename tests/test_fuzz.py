@@ -543,6 +543,9 @@ TRAIN_NONSENSE = {
     "--time_limit": ["0", "-1", "nan", "inf", "-1e-320", "1e308"],
     "--job_timeout": ["-1", "nan", "inf", "-1e308", "1e308"],
     "--target": ["nan", "inf", "-inf"],
+    "--train_max_steps": ["0", "-1", "1000000000000000000000000", "1.5"],
+    "--fall_penalty": ["nan", "inf", "-inf", "1e308"],
+    "--progress_weight": ["-1", "nan", "inf", "1e308", "2"],  # 2: the fuzz game is no pybullet walker
     "-s": ["-1", "-1000000000000", "1e308", "abc"],
 }
 # What each flag needs beside it to be checked at all (-o pepg takes --learning_rate and --sigma_decay).

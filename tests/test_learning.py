@@ -73,6 +73,25 @@ def test_removing_the_alive_bonus_lowers_training_rewards_by_one_a_step():
     assert np.allclose(np.array(plain) - np.array(shaped), np.array(steps) * 1.0)
 
 
+def test_fall_penalty_and_progress_weight_shape_training_rewards_only_by_what_they_name():
+    game = config.with_network(config.get_game(HOPPER), ())
+    policy = model.make_model(game)
+    policy.set_model_params(policy.random_params(np.random.default_rng(3), 0.2))
+    env = model.make_env(game)
+    plain, steps = model.simulate(policy, env, num_episode=3, seed=5)
+    # A random hopper falls (the env terminates its episode) well before 1,000 steps: one penalty an episode.
+    assert max(steps) < 1000
+    fallen, fallen_steps = model.simulate(policy, env, num_episode=3, seed=5, fall_penalty=100.0)
+    assert fallen_steps == steps and np.allclose(np.array(plain) - np.array(fallen), 100.0)
+    capped, capped_steps = model.simulate(policy, env, num_episode=3, seed=5, fall_penalty=100.0, max_len=3)
+    assert capped_steps == [3, 3, 3] and min(steps) > 3  # capped before it fell: no penalty
+    assert np.allclose(capped, model.simulate(policy, env, num_episode=3, seed=5, max_len=3)[0])
+    progress = []  # the progress term of every step, as the env reports it
+    weighted, _ = model.simulate(policy, env, num_episode=1, seed=5, progress_weight=3.0,
+                                 step_callback=lambda: progress.append(env.unwrapped.rewards[1]))
+    assert np.isclose(weighted[0] - plain[0], 2.0 * sum(progress[1:]))  # the first call is after the reset
+
+
 def test_clipup_never_exceeds_its_max_speed_and_follows_the_gradient():
     rule = es.ClipUp(3, max_speed=0.5)
     gradient = np.array([3.0, 4.0, 0.0])
@@ -136,6 +155,9 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     (["cartpole_swingup", "-o", "pepg", "--learning_rate", "0"], "--learning_rate must be from 1e-09 to 1000"),
     (["cartpole_swingup", "--steps", "0"], "--steps must be at least 1"),
     (["cartpole_swingup", "--activation", "swish"], "invalid choice"),
+    (["cartpole_swingup", "--progress_weight", "3"], "is not one of pybullet's walkers"),
+    (["bullet_hopper", "--train_max_steps", "0"], "--train_max_steps must be at least 1"),
+    (["bullet_hopper", "--fall_penalty", "nan"], "--fall_penalty must be a finite number"),
 ])
 def test_bad_learning_flags_are_one_line_errors(tmp_path, arguments, message):
     completed = run_train(arguments, tmp_path, expect_status=2)
