@@ -60,11 +60,16 @@ def test_the_policy_sees_normalised_observations_in_both_paths():
     assert np.allclose(policy.forward(observation[None, :], 3)[0], action)
 
 
-def test_removing_the_alive_bonus_lowers_training_rewards_by_one_a_step():
+def random_linear_hopper():
+    """The hopper's game with a linear policy of random parameters (it falls within a few steps), and its env."""
     game = config.with_network(config.get_game(HOPPER), ())
     policy = model.make_model(game)
     policy.set_model_params(policy.random_params(np.random.default_rng(3), 0.2))
-    env = model.make_env(game)
+    return game, policy, model.make_env(game)
+
+
+def test_removing_the_alive_bonus_lowers_training_rewards_by_one_a_step():
+    game, policy, env = random_linear_hopper()
     plain, steps = model.simulate(policy, env, num_episode=2, seed=5)
     stats = model.ObservationStats(game.input_size)
     shaped, shaped_steps = model.simulate(policy, env, num_episode=2, seed=5, reward_offset=game.alive_bonus,
@@ -74,10 +79,7 @@ def test_removing_the_alive_bonus_lowers_training_rewards_by_one_a_step():
 
 
 def test_fall_penalty_and_progress_weight_shape_training_rewards_only_by_what_they_name():
-    game = config.with_network(config.get_game(HOPPER), ())
-    policy = model.make_model(game)
-    policy.set_model_params(policy.random_params(np.random.default_rng(3), 0.2))
-    env = model.make_env(game)
+    game, policy, env = random_linear_hopper()
     plain, steps = model.simulate(policy, env, num_episode=3, seed=5)
     # A random hopper falls (the env terminates its episode) well before 1,000 steps: one penalty an episode.
     assert max(steps) < 1000
