@@ -123,6 +123,13 @@ class Settings:
     progress_weight: float = dataclasses.field(default=1.0, metadata={
         "help": "weigh the progress term of pybullet's walkers' reward by this in training (1: the env's own); "
                 "evaluations keep the env's reward"})
+    progress_weight_final: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "move --progress_weight linearly to this between generations --progress_anneal_start and "
+                "--progress_anneal_end (unset: the weight stays constant)"})
+    progress_anneal_start: int = dataclasses.field(default=0, metadata={
+        "help": "the generation where --progress_weight starts moving to --progress_weight_final"})
+    progress_anneal_end: int = dataclasses.field(default=0, metadata={
+        "help": "the generation from which --progress_weight_final holds"})
     update_rule: Optional[str] = dataclasses.field(default=None, metadata={
         "choices": tuple(es.UPDATE_RULES), "help": "how pepg and openes move the mean: adam (default), sgd, clipup"})
     learning_rate: Optional[float] = dataclasses.field(default=None, metadata={
@@ -446,7 +453,14 @@ def check_values(settings):
                          % (SHAPING_LIMIT, SHAPING_LIMIT, settings.fall_penalty))
     if not (math.isfinite(settings.progress_weight) and 0 <= settings.progress_weight <= PROGRESS_WEIGHT_MAX):
         raise UsageError("--progress_weight must be from 0 to %g, got %s" % (PROGRESS_WEIGHT_MAX, settings.progress_weight))
-    if settings.progress_weight != 1.0 and game.alive_bonus == 0:
+    if settings.progress_weight_final is not None and not (
+            math.isfinite(settings.progress_weight_final) and 0 <= settings.progress_weight_final <= PROGRESS_WEIGHT_MAX):
+        raise UsageError("--progress_weight_final must be from 0 to %g, got %s"
+                         % (PROGRESS_WEIGHT_MAX, settings.progress_weight_final))
+    if not 0 <= settings.progress_anneal_start <= settings.progress_anneal_end <= COUNT_LIMITS["generations"]:
+        raise UsageError("--progress_anneal_start and --progress_anneal_end must be generations with 0 <= start <= end, "
+                         "got %d and %d" % (settings.progress_anneal_start, settings.progress_anneal_end))
+    if (settings.progress_weight != 1.0 or settings.progress_weight_final not in (None, 1.0)) and game.alive_bonus == 0:
         raise UsageError("%s is not one of pybullet's walkers, whose reward has a progress term: drop "
                          "--progress_weight" % settings.game)
     # ask() builds the population (popsize x parameters doubles) a few times over: refuse what cannot fit.
@@ -1481,7 +1495,8 @@ def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbea
     max_len, shaping = job.max_len, {}
     if training:  # what is done to a reward before it becomes fitness: here, and in model.simulate
         shaping = {"reward_offset": game.alive_bonus * settings.remove_alive_bonus,
-                   "fall_penalty": settings.fall_penalty, "progress_weight": settings.progress_weight}
+                   "fall_penalty": settings.fall_penalty,
+                   "progress_weight": training_progress_weight(settings, job.generation)}
         if settings.train_max_steps:
             max_len = settings.train_max_steps if max_len <= 0 else min(max_len, settings.train_max_steps)
     rewards, steps, stats = [], [], []
@@ -1506,6 +1521,16 @@ def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbea
     return mpi_protocol.Result(job.generation, job.index, job.evaluation, tuple(rewards), tuple(steps),
                                time.perf_counter() - started_at, setup_s,
                                tuple(stats) if training and settings.obs_norm else None)
+
+
+def training_progress_weight(settings, generation):
+    """--progress_weight at `generation`: moved linearly to --progress_weight_final between the anneal
+    generations, when that is set; a function of the generation only, so every rank and layout agree."""
+    if settings.progress_weight_final is None:
+        return settings.progress_weight
+    start, end = settings.progress_anneal_start, settings.progress_anneal_end
+    fraction = 1.0 if generation >= end else 0.0 if generation <= start else (generation - start) / (end - start)
+    return settings.progress_weight + fraction * (settings.progress_weight_final - settings.progress_weight)
 
 
 class RolloutError(RuntimeError):

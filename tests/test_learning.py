@@ -94,6 +94,14 @@ def test_fall_penalty_and_progress_weight_shape_training_rewards_only_by_what_th
     assert np.isclose(weighted[0] - plain[0], 2.0 * sum(progress[1:]))  # the first call is after the reset
 
 
+def test_the_progress_weight_moves_linearly_between_the_anneal_generations():
+    settings = train.parse_settings(["bullet_ant", "--progress_weight", "3", "--progress_weight_final", "1",
+                                     "--progress_anneal_start", "10", "--progress_anneal_end", "20"])
+    weights = [train.training_progress_weight(settings, generation) for generation in (0, 10, 15, 20, 99)]
+    assert weights == [3.0, 3.0, 2.0, 1.0, 1.0]
+    assert train.training_progress_weight(train.parse_settings(["bullet_ant", "--progress_weight", "3"]), 99) == 3.0
+
+
 def test_clipup_never_exceeds_its_max_speed_and_follows_the_gradient():
     rule = es.ClipUp(3, max_speed=0.5)
     gradient = np.array([3.0, 4.0, 0.0])
@@ -160,6 +168,8 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     (["cartpole_swingup", "--progress_weight", "3"], "is not one of pybullet's walkers"),
     (["bullet_hopper", "--train_max_steps", "0"], "--train_max_steps must be at least 1"),
     (["bullet_hopper", "--fall_penalty", "nan"], "--fall_penalty must be a finite number"),
+    (["bullet_hopper", "--progress_anneal_start", "9", "--progress_anneal_end", "3"], "0 <= start <= end"),
+    (["cartpole_swingup", "--progress_weight_final", "2"], "is not one of pybullet's walkers"),
 ])
 def test_bad_learning_flags_are_one_line_errors(tmp_path, arguments, message):
     completed = run_train(arguments, tmp_path, expect_status=2)
