@@ -920,7 +920,9 @@ def summarise(settings, results):
         episode_rewards[result.index:end] = result.episode_rewards
         train_steps[result.index:end] = result.steps
         if result.observation_stats is not None:
-            stats_by_candidate.update(enumerate(result.observation_stats, result.index))
+            # None for a candidate whose physics went NaN: its observations are not counted
+            stats_by_candidate.update((index, stats) for index, stats in enumerate(result.observation_stats, result.index)
+                                      if stats is not None)
     # Row by row, as np.mean and np.min of each candidate's own rewards would give.
     fitness = episode_rewards.min(axis=1) if settings.batch_mode == "min" else episode_rewards.mean(axis=1)
     if not np.isfinite(fitness).any():

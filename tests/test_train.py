@@ -344,9 +344,11 @@ def rank_process(launcher_pid, rank):
     raise AssertionError("rank %d not found below pid %d" % (rank, launcher_pid))
 
 
-def test_candidates_with_non_finite_rewards_rank_last_and_the_run_goes_on(tmp_path):
+@pytest.mark.parametrize("normalising", [[], ["--obs_norm"]], ids=["raw", "obs_norm"])
+def test_candidates_with_non_finite_rewards_rank_last_and_the_run_goes_on(tmp_path, normalising):
+    # With --obs_norm, a NaN candidate's observations are left out of the statistics its batch carries.
     completed = run_train(["tests.broken_env:NaNRewardSometimes-v0", "-n", "2", "-t", "4", "--generations", "3"]
-                          + QUICK, tmp_path)
+                          + QUICK + normalising, tmp_path)
     assert "non-finite rewards; they rank last" in completed.stderr
     assert "RuntimeWarning" not in completed.stderr  # said once by the master, not by every rank's optimizer
     history = load(tmp_path, "tests.broken_env_NaNRewardSometimes-v0.cma.1.8", ".hist.json")
