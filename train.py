@@ -1488,7 +1488,8 @@ def resynchronise(channel, job, inbox):
 def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbeat=None):
     """The episodes of a job's candidates, one after another. Training episodes gather observation
     statistics and score the shaped reward (--remove_alive_bonus, --fall_penalty, --progress_weight,
-    capped at --train_max_steps); evaluations score the env's own reward over its whole episode. `heartbeat` is called after every step (it tells the master this rank is alive)."""
+    capped at --train_max_steps); evaluations score the env's own reward over its whole episode.
+    `heartbeat` is called after every step (it tells the master this rank is alive)."""
     import model
 
     started_at = time.perf_counter()
