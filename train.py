@@ -59,7 +59,7 @@ TRAIN_STREAM, EVAL_STREAM = 0, 1
 JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
 # Short episodes travel several to a message (JobDispatcher.batch_size): rank 0 spends about MESSAGE_COST_S of CPU
 # on a job of one candidate and its result (bench/master.py), and batches so that this is at most MASTER_LOAD_TARGET
-# of its time: 64 workers on 40 ms episodes get 4 candidates a message, 2 workers never more than one.
+# of its time: 64 workers on 40 ms episodes get 4 candidates a message, 2 workers one unless episodes take under 4 ms.
 MESSAGE_COST_S = 100e-6
 MASTER_LOAD_TARGET = 0.05
 STOP_GRACE_S = 10.0  # how long workers told to stop may take to finish the episode they are in
