@@ -134,8 +134,12 @@ def json_safe(value):
         plain = value.tolist()
         # A numeric array whose values are all finite is plain once listed (a parameter vector, every save).
         kind = getattr(getattr(value, "dtype", None), "kind", None)
-        if kind in ("i", "u", "b") or (kind == "f" and all(map(math.isfinite, value.ravel().tolist()))):
+        if kind in ("i", "u", "b"):
             return plain
+        if kind == "f":
+            flat = plain if getattr(value, "ndim", 0) == 1 else value.ravel().tolist()  # a vector is listed once
+            if all(map(math.isfinite, flat)):
+                return plain
         return json_safe(plain)
     if isinstance(value, float):
         return value if math.isfinite(value) else None
