@@ -185,12 +185,15 @@ def _row_generator(generation_seed, row):
     return np.random.default_rng(np.random.SeedSequence([generation_seed, row]))
 
 
-def _standard_normal_rows(generation_seed, num_rows, num_params):
-    # One stream per row so any row can be rebuilt alone; measured at popsize 256 this costs
-    # about 2-3 ms per generation more than one block draw at n=100 and nothing at n>=1000.
-    noise = np.empty((num_rows, num_params))
+def _standard_normal_rows(generation_seed, num_rows, num_params, antithetic=False):
+    """Row r from row r's own stream, so any row can be rebuilt alone (measured at popsize 256: about
+    2-3 ms a generation more than one block draw at n=100, nothing at n>=1000); `antithetic`: then the
+    same rows negated, below them."""
+    noise = np.empty((2 * num_rows if antithetic else num_rows, num_params))
     for row in range(num_rows):
         _row_generator(generation_seed, row).standard_normal(out=noise[row])
+    if antithetic:
+        np.negative(noise[:num_rows], out=noise[num_rows:])
     return noise
 
 
@@ -502,10 +505,10 @@ class OpenES(MeanCentredStrategy):
         return self.popsize // 2 if self.antithetic else self.popsize
 
     def _sample(self, generation_seed):
-        noise = _standard_normal_rows(generation_seed, self._num_streams(), self.num_params)
-        if self.antithetic:
-            noise = np.concatenate([noise, -noise])
-        return self.mu + self.sigma * noise, noise
+        noise = _standard_normal_rows(generation_seed, self._num_streams(), self.num_params, self.antithetic)
+        solutions = self.sigma * noise
+        solutions += self.mu  # mu + sigma * noise, with one array fewer made (every rank asks every generation)
+        return solutions, noise
 
     def _rebuild(self, index):
         stream = index % self._num_streams()
@@ -570,12 +573,14 @@ class PEPG(MeanCentredStrategy):
         return 0 if self.average_baseline else 1
 
     def _sample(self, generation_seed):
-        noise = _standard_normal_rows(generation_seed, self.batch_size, self.num_params)
-        epsilon = noise * self.sigma
-        parts = [self.mu + epsilon, self.mu - epsilon]
-        if not self.average_baseline:
-            parts.insert(0, self.mu[np.newaxis, :])
-        return np.concatenate(parts), epsilon
+        epsilon = _standard_normal_rows(generation_seed, self.batch_size, self.num_params)
+        epsilon *= self.sigma
+        offset = self._row_offset()  # row 0 is the mean itself without the average baseline
+        solutions = np.empty((offset + 2 * self.batch_size, self.num_params))
+        solutions[:offset] = self.mu
+        np.add(self.mu, epsilon, out=solutions[offset:offset + self.batch_size])
+        np.subtract(self.mu, epsilon, out=solutions[offset + self.batch_size:])
+        return solutions, epsilon
 
     def _rebuild(self, index):
         pair_row = index - self._row_offset()
@@ -652,9 +657,10 @@ class SNES(EvolutionStrategy):
         self.sigma = np.full(self.num_params, self.sigma_init)
 
     def _sample(self, generation_seed):
-        noise = _standard_normal_rows(generation_seed, self.popsize // 2, self.num_params)
-        noise = np.concatenate([noise, -noise])
-        return self.mu + self.sigma * noise, noise
+        noise = _standard_normal_rows(generation_seed, self.popsize // 2, self.num_params, antithetic=True)
+        solutions = self.sigma * noise
+        solutions += self.mu
+        return solutions, noise
 
     def _rebuild(self, index):
         pair = index % (self.popsize // 2)

@@ -28,7 +28,6 @@ import argparse
 import collections
 import contextlib
 import dataclasses
-import hashlib
 import importlib.metadata
 import math
 import pickle
@@ -40,6 +39,7 @@ import time
 import traceback
 import typing
 import warnings
+import zlib
 from typing import Optional
 
 import numpy as np
@@ -582,10 +582,13 @@ def episode_job_seed(run_seed, stream, generation, index):
 
 
 def arrays_digest(*arrays):
-    digest = hashlib.blake2b(digest_size=8)
+    """A checksum of the arrays' exact float64 values, chained in order. It only has to tell two replicas'
+    candidates apart, so CRC-32 will do: it reads a 256 x 641 population in a sixth of blake2b's time, and
+    every rank computes it every generation."""
+    checksum = 0
     for array in arrays:
-        digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
-    return digest.hexdigest()
+        checksum = zlib.crc32(memoryview(np.ascontiguousarray(array, dtype=np.float64)).cast("B"), checksum)
+    return "%08x" % checksum
 
 
 class Evolution:
