@@ -85,6 +85,24 @@ def test_a_message_carries_several_candidates_only_when_episodes_are_short():
     assert dispatcher.batch_size(mpi_protocol.Job(0, 0, 256, 1, False, -1, "digest")) == 1  # nothing measured yet
 
 
+def test_the_generation_digest_sees_one_changed_bit_anywhere():
+    import numpy as np
+    import train
+
+    candidates = np.random.default_rng(0).standard_normal((256, 641))
+    mean = candidates.mean(axis=0)
+    digest = train.arrays_digest(candidates, mean)
+    assert train.arrays_digest(np.asfortranarray(candidates), mean.copy()) == digest  # the values, not the layout
+    assert train.arrays_digest(mean, candidates) != digest
+    for row, column in ((0, 0), (17, 300), (255, 640)):
+        drifted = candidates.copy()
+        drifted[row, column] = np.nextafter(drifted[row, column], np.inf)  # one ulp: a BLAS build's difference
+        assert train.arrays_digest(drifted, mean) != digest
+    drifted_mean = mean.copy()
+    drifted_mean[5] = np.nextafter(drifted_mean[5], -np.inf)
+    assert train.arrays_digest(candidates, drifted_mean) != digest
+
+
 def test_a_drifting_replica_is_resynchronised_and_changes_nothing(tmp_path, monkeypatch):
     arguments = [GAME, "-o", "cma", "-n", "2", "-t", "4", "--generations", "3", "-s", "5"] + QUICK
     run_train(arguments, tmp_path / "plain")
