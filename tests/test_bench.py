@@ -86,3 +86,12 @@ def test_master_prints_rank_zeros_cpu_and_the_long_run_ratio():
     assert sorted(length_rows) == ["early", "end", "ratio"]
     assert all(len(row) == 5 and all(float(value) > 0 for value in row[2:]) for row in length_rows.values())
     assert output.count("command: python ") == 3
+
+
+def test_master_phases_names_where_rank_zeros_cpu_goes():
+    output = run_bench("master_phases.py", "--workers", "2", "--generations", "4", timeout=120)
+    assert "over 4 generations" in output
+    phases = {line[:28].strip(): line[28:].split() for line in output.splitlines()[2:]}
+    assert {"ask", "conclude (tell)", "finish (results)", "poll", "finish_generation (files)"} <= set(phases)
+    assert all(float(ms) >= 0 and float(calls) > 0 for ms, calls in phases.values())
+    assert float(phases["conclude (tell)"][1]) == 1.0  # one update a generation
