@@ -201,6 +201,14 @@ TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
             "update_rule": "clipup", "learning_rate": 0.0075, "sigma_init": 0.04, "sigma_decay": 1.0,
             "weight_decay": 0.0}),
     }),
+    # BipedalWalker pays -100 for a fall: in training that cost is cancelled (a negative fall penalty), so
+    # trying a stride is not worse than standing still; the evaluations keep it.
+    "biped": types.MappingProxyType({
+        "optimizer": "pepg", "hidden": "0", "obs_norm": True, "fall_penalty": -100.0,
+        "optimizer_settings": types.MappingProxyType({
+            "update_rule": "clipup", "learning_rate": 0.03, "sigma_init": 0.2, "sigma_decay": 1.0,
+            "weight_decay": 0.0}),
+    }),
 })
 
 

@@ -94,6 +94,18 @@ def test_fall_penalty_and_progress_weight_shape_training_rewards_only_by_what_th
     assert np.isclose(weighted[0] - plain[0], 2.0 * sum(progress[1:]))  # the first call is after the reset
 
 
+def test_the_bipeds_negative_fall_penalty_cancels_the_minus_100_of_its_falls():
+    game = config.with_network(config.get_game("biped"), ())
+    policy = model.make_model(game)
+    policy.set_model_params(policy.random_params(np.random.default_rng(1), 1.0))
+    env = model.make_env(game)
+    plain, steps = model.simulate(policy, env, num_episode=2, seed=5)
+    assert max(steps) < 1600 and max(plain) < -90  # it falls within 100 steps, and the env charges the fall 100
+    recipe_shaped, shaped_steps = model.simulate(policy, env, num_episode=2, seed=5,
+                                                 fall_penalty=config.TRAINING_RECIPES["biped"]["fall_penalty"])
+    assert shaped_steps == steps and np.allclose(np.array(recipe_shaped) - np.array(plain), 100.0)
+
+
 def test_the_progress_weight_moves_linearly_between_the_anneal_generations():
     settings = train.parse_settings(["bullet_ant", "--progress_weight", "3", "--progress_weight_final", "1",
                                      "--progress_anneal_start", "10", "--progress_anneal_end", "20"])
@@ -151,6 +163,9 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     # Another optimizer takes the recipe's game settings but none of its optimizer's.
     other = train.parse_settings([HOPPER, "-o", "cma"])
     assert other.obs_norm and other.hidden == "0" and other.update_rule is None and other.sigma_decay is None
+    # The biped's recipe cancels BipedalWalker's -100 for a fall in training (a negative --fall_penalty).
+    biped = train.parse_settings(["biped", "-n", "2", "-t", "16"])
+    assert (biped.fall_penalty, biped.sigma_init, biped.run_name) == (-100.0, 0.2, "biped-h0.pepg.1.32")
     # Games without a recipe keep the global defaults, estool's network included.
     plain = train.parse_settings(["cartpole_swingup"])
     assert not plain.obs_norm and plain.hidden is None and plain.run_name == "cartpole_swingup.cma.1.32"
