@@ -119,7 +119,8 @@ class Settings:
         "help": "cap training episodes at this many steps (evaluations and replays play the env's whole episode)"})
     fall_penalty: float = dataclasses.field(default=0.0, metadata={
         "help": "subtract this once from a training episode the env ends (a walker's fall), not from one "
-                "truncated or capped; evaluations keep the env's reward"})
+                "truncated or capped; negative: add it (the biped's recipe, -100, cancels the 100 BipedalWalker "
+                "charges for a fall); evaluations keep the env's reward"})
     progress_weight: float = dataclasses.field(default=1.0, metadata={
         "help": "weigh the progress term of pybullet's walkers' reward by this in training (1: the env's own); "
                 "evaluations keep the env's reward"})
