@@ -16,7 +16,7 @@ backing off by a quarter a look to 4 ms).
 import pickle
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Optional
 
 import numpy as np
@@ -109,10 +109,7 @@ class Job:
         """(the first `count` candidates as a Job, the rest as a Job or None)."""
         if count >= self.count:
             return self, None
-        return (Job(self.generation, self.index, count, self.num_episode, self.evaluation, self.max_len,
-                    self.state_digest),
-                Job(self.generation, self.index + count, self.count - count, self.num_episode, self.evaluation,
-                    self.max_len, self.state_digest))
+        return replace(self, count=count), replace(self, index=self.index + count, count=self.count - count)
 
 
 @dataclass

@@ -452,12 +452,10 @@ def check_values(settings):
     if not (math.isfinite(settings.fall_penalty) and abs(settings.fall_penalty) <= SHAPING_LIMIT):
         raise UsageError("--fall_penalty must be a finite number from -%g to %g, got %s"
                          % (SHAPING_LIMIT, SHAPING_LIMIT, settings.fall_penalty))
-    if not (math.isfinite(settings.progress_weight) and 0 <= settings.progress_weight <= PROGRESS_WEIGHT_MAX):
-        raise UsageError("--progress_weight must be from 0 to %g, got %s" % (PROGRESS_WEIGHT_MAX, settings.progress_weight))
-    if settings.progress_weight_final is not None and not (
-            math.isfinite(settings.progress_weight_final) and 0 <= settings.progress_weight_final <= PROGRESS_WEIGHT_MAX):
-        raise UsageError("--progress_weight_final must be from 0 to %g, got %s"
-                         % (PROGRESS_WEIGHT_MAX, settings.progress_weight_final))
+    for name in ("progress_weight", "progress_weight_final"):
+        weight = getattr(settings, name)
+        if weight is not None and not (math.isfinite(weight) and 0 <= weight <= PROGRESS_WEIGHT_MAX):
+            raise UsageError("--%s must be from 0 to %g, got %s" % (name, PROGRESS_WEIGHT_MAX, weight))
     if not 0 <= settings.progress_anneal_start <= settings.progress_anneal_end <= COUNT_LIMITS["generations"]:
         raise UsageError("--progress_anneal_start and --progress_anneal_end must be generations with 0 <= start <= end, "
                          "got %d and %d" % (settings.progress_anneal_start, settings.progress_anneal_end))
