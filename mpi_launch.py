@@ -13,6 +13,7 @@ when it does not, the rank cannot learn them and says so in one line.
 
 import atexit
 import collections
+import ctypes
 import dataclasses
 import os
 import re
@@ -215,6 +216,39 @@ def placement_arguments(hostfile=None):
     if not any(argument in ("-f", "-hosts") for argument in arguments) and os.environ.get("HYDRA_HOST_FILE"):
         read_hostfile(os.environ["HYDRA_HOST_FILE"])
     return arguments
+
+
+# glibc's mallopt parameter M_PERTURB: with byte B, malloc fills what it hands out with B ^ 0xff.
+_MALLOC_PERTURB = -6
+_ZERO_NEW_MEMORY = 0xff
+
+
+def _glibc_mallopt():
+    """glibc's mallopt, or None where the C library is another (musl, macOS) or cannot be loaded."""
+    try:
+        os.confstr("CS_GNU_LIBC_VERSION")
+        return ctypes.CDLL(None).mallopt
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def start_mpi():
+    """mpi4py's MPI module, with MPI started. In a Slurm job step, what malloc hands out while MPI starts is
+    zeroed. MPICH sends the ranks' UCX addresses through PMI in buffers whose unused bytes it leaves as they
+    were, run-length coded, 1024 characters a `put` at most; Slurm's pmi2 plugin reads a PMI-1 request with
+    a single read of at most 1024 bytes. When stale heap bytes fill that padding, the `put` line outgrows the
+    read, Slurm parses the two parts as two requests ("mpi/pmi2: value not properly terminated"), and the
+    ranks abort or wait in MPI_Init for ever (every sbatch launch of cluster/slurm_check.sh under pytest did,
+    until MALLOC_PERTURB_ zeroed the memory). Zeroed padding codes short. Training runs with malloc as it was."""
+    mallopt = _glibc_mallopt() if "SLURM_STEP_ID" in os.environ else None
+    if mallopt:
+        mallopt(_MALLOC_PERTURB, _ZERO_NEW_MEMORY)
+    try:
+        from mpi4py import MPI
+    finally:
+        if mallopt:
+            mallopt(_MALLOC_PERTURB, 0)
+    return MPI
 
 
 def refuse_inside_a_slurm_step(num_ranks):

@@ -1607,8 +1607,7 @@ def main(argv=None):
 
 
 def run_rank(argv):
-    from mpi4py import MPI
-
+    MPI = mpi_launch.start_mpi()
     comm = MPI.COMM_WORLD
     channel = mpi_protocol.Channel(comm)
     try:

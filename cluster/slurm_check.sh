@@ -146,55 +146,66 @@ cd "$repo"
 # sbatch passes this environment to its jobs: the venv's python first on PATH.
 export PATH=$(dirname "$python"):$PATH
 
-wait_for_job() {  # JOBID: until it has left the queue (sbatch --wait polls only every few seconds)
+# Slurm's pmi2 plugin takes each PMI-1 request from a single read of at most 1024 bytes; a longer line
+# is parsed as two requests and the ranks abort in MPI_Init, or wait there for ever. train.py keeps its
+# lines short (mpi_launch.start_mpi); should one outgrow the read again, stop at its first sign and say so.
+misread_by_slurm() { grep -q "mpi/pmi2: value not properly terminated\|mpi/pmi2: request not begin with" "$1"; }
+misread="Slurm's pmi2 plugin misread a PMI request longer than its 1024-byte read (see mpi_launch.start_mpi)"
+
+wait_for_job() {  # JOBID [OUTPUT]: until it has left the queue (sbatch --wait polls only every few seconds);
+                  # status 10, the job cancelled, as soon as OUTPUT shows Slurm misreading a request
     for _ in $(seq 1 600); do
         [ -z "$(on 1 squeue -h -j "$1" -o %i 2>/dev/null)" ] && return 0
+        if [ -n "${2:-}" ] && [ -f "$2" ] && misread_by_slurm "$2"; then
+            on 1 scancel --quiet "$1" || true
+            wait_for_job "$1"
+            return 10
+        fi
         sleep 0.2
     done
     fail "job $1 still queued or running after 120 s"
 }
 
+until_misread() {  # OUTPUT COMMAND...: COMMAND's status, its output in OUTPUT; 10, COMMAND stopped, as soon
+                   # as OUTPUT shows Slurm misreading a request
+    local output=$1 pid status=0
+    shift
+    "$@" > "$output" 2>&1 &
+    pid=$!
+    while kill -0 "$pid" 2>/dev/null; do
+        if misread_by_slurm "$output"; then
+            kill "$pid" 2>/dev/null || true
+            wait "$pid" || true
+            return 10
+        fi
+        sleep 0.2
+    done
+    wait "$pid" || status=$?
+    return "$status"
+}
+
 echo "plain: python train.py ${args[*]}"
 "$python" train.py "${args[@]}" --log_dir "$work/plain" > "$work/plain.out" 2>&1 || fail "plain run: $(tail -3 "$work/plain.out")"
 
-# Slurm's pmi2 plugin, serving the PMI-1 wire protocol that the mpich wheel speaks, now and then
-# misreads a long `put` (a UCX address) as two requests; the ranks then abort at MPI_Init. That is
-# Slurm's bug, not the run's: say so and try once more.
-misread_by_slurm() { grep -q "mpi/pmi2: value not properly terminated\|mpi/pmi2: request not begin with" "$1"; }
-
 link_bytes() { if [ -n "$cluster" ]; then bash "$repo/cluster/netns_hosts.sh" bytes "$cluster"; fi; }
-for attempt in 1 2; do
-    echo "srun: srun --mpi=pmi2 -N $nodes -n $ranks python train.py ..."
-    link_bytes > "$work/links.before"
-    rm -rf "$work/srun"
-    status=0
-    timeout 120 "${head[@]}" srun --mpi=pmi2 --kill-on-bad-exit=1 -N "$nodes" -n "$ranks" python train.py "${args[@]}" \
-        --log_dir "$work/srun" > "$work/srun.out" 2>&1 || status=$?
-    [ "$status" = 0 ] && break
-    if [ "$attempt" = 1 ] && misread_by_slurm "$work/srun.out"; then
-        echo "srun: Slurm's pmi2 plugin misread a PMI request (its known bug with long lines); once more"
-        continue
-    fi
-    fail "srun run, exit $status: $(grep -v 'mpi/pmi2' "$work/srun.out" | tail -n 5)"
-done
+echo "srun: srun --mpi=pmi2 -N $nodes -n $ranks python train.py ..."
+link_bytes > "$work/links.before"
+status=0
+until_misread "$work/srun.out" timeout 120 "${head[@]}" srun --mpi=pmi2 --kill-on-bad-exit=1 -N "$nodes" -n "$ranks" \
+    python train.py "${args[@]}" --log_dir "$work/srun" || status=$?
+[ "$status" = 10 ] && fail "srun run: $misread"
+[ "$status" = 0 ] || fail "srun run, exit $status: $(tail -n 5 "$work/srun.out")"
 if [ -n "$cluster" ]; then
     link_bytes | paste -d ' ' - "$work/links.before" |
         awk '{ printf "srun: %s-%s link carried %d bytes\n", $1, $2, $3 + $4 - $7 - $8 }'
 fi
 
-for attempt in 1 2; do
-    echo "sbatch: sbatch -N $nodes --ntasks=$ranks cluster/train.sbatch ..."
-    rm -rf "$work/sbatch"
-    job=$(on 1 sbatch --parsable -N "$nodes" --ntasks="$ranks" -o "$work/sbatch.out" cluster/train.sbatch "${args[@]}" \
-          --log_dir "$work/sbatch")
-    wait_for_job "$job"
-    [ -s "$work/sbatch/$run.hist.json" ] && break
-    if [ "$attempt" = 1 ] && misread_by_slurm "$work/sbatch.out"; then
-        echo "sbatch: Slurm's pmi2 plugin misread a PMI request (its known bug with long lines); once more"
-        continue
-    fi
-    break  # the comparison below reports it
-done
+echo "sbatch: sbatch -N $nodes --ntasks=$ranks cluster/train.sbatch ..."
+job=$(on 1 sbatch --parsable -N "$nodes" --ntasks="$ranks" -o "$work/sbatch.out" cluster/train.sbatch "${args[@]}" \
+      --log_dir "$work/sbatch")
+status=0
+wait_for_job "$job" "$work/sbatch.out" || status=$?
+[ "$status" = 10 ] && fail "sbatch run: $misread"
 
 echo "alloc: sbatch -N $nodes -n $ranks --wrap \"python train.py ...\""
 job=$(on 1 sbatch --parsable -N "$nodes" -n "$ranks" -o "$work/alloc.out" --wrap "python train.py ${args[*]} --log_dir $work/alloc")
