@@ -15,6 +15,7 @@ import atexit
 import collections
 import ctypes
 import dataclasses
+import json
 import os
 import re
 import shlex
@@ -102,7 +103,9 @@ def _stop_while_starting(_signum, _frame):
 WATCH_VARIABLE = "TRAIN_WATCH_RANKS"
 # What a rank's watcher prints when the rank is gone without a word; the launcher reads it in mpiexec's output.
 RANK_GONE_LINE = re.compile(r"note: rank (?P<rank>[0-9]+) \(pid (?P<pid>[0-9]+)\) on host (?P<host>\S+) ended without a word")
-_goodbye = []  # the write end of the pipe to this rank's watcher
+# "PID:FD": the write end of the pipe to the watcher of process PID. The process keeps it in its environment,
+# not in this module: train.py may run as __main__ and be imported as train, and one watcher serves both.
+WATCHER_PIPE_VARIABLE = "TRAIN_RANK_WATCHER_PIPE"
 
 
 def watch_this_rank(rank):
@@ -112,7 +115,7 @@ def watch_this_rank(rank):
     the launcher, which shows none of them. When mpiexec cleans up after a death it kills the other ranks,
     whose watchers then speak too, later: the first note names the rank that died. Started before MPI
     starts (a fork after MPI_Init is not safe); a normal exit says goodbye (atexit), see ending_on_purpose."""
-    if _goodbye:
+    if _watcher_pipe() is not None:
         return
     read_end, write_end = os.pipe()
     line = "note: rank %d (pid %d) on host %s ended without a word: killed (kill -9, the OOM killer) or crashed " \
@@ -127,20 +130,29 @@ def watch_this_rank(rank):
         return  # no /bin/sh: the rank runs unwatched
     finally:
         os.close(read_end)
-    _goodbye.append(write_end)
+    os.environ[WATCHER_PIPE_VARIABLE] = "%d:%d" % (os.getpid(), write_end)
     atexit.register(ending_on_purpose)
+
+
+def _watcher_pipe():
+    """The write end of the pipe to this process's watcher, or None (none started, or the variable was inherited
+    from a parent process)."""
+    pid, _, handle = os.environ.get(WATCHER_PIPE_VARIABLE, "").partition(":")
+    return int(handle) if pid == str(os.getpid()) and handle.isdigit() else None
 
 
 def ending_on_purpose():
     """Tell this rank's watcher that the rank ends by its own decision (a normal exit, or an abort after it
     printed why): it then prints nothing. Call it before os._exit or MPI_Abort."""
-    while _goodbye:
-        handle = _goodbye.pop()
-        try:
-            os.write(handle, b"bye\n")
-            os.close(handle)
-        except OSError:
-            pass
+    handle = _watcher_pipe()
+    if handle is None:
+        return
+    del os.environ[WATCHER_PIPE_VARIABLE]
+    try:
+        os.write(handle, b"bye\n")
+        os.close(handle)
+    except OSError:
+        pass
 
 
 def leave_stop_signals_to_the_master():
@@ -552,6 +564,17 @@ def saved_generations(checkpoint):
     if isinstance(saved.get("history_rows"), list):
         return len(saved["history_rows"])
     return None
+
+
+def generations_in_mean_file(path):
+    """How many generations the mean in the run's NAME.json at `path` follows, or None if it cannot be read. The
+    master writes it just after the checkpoint, so a kill between the two leaves it one generation behind."""
+    try:
+        with open(path, encoding="utf-8") as stream:
+            generation = json.load(stream).get("generation")
+    except (OSError, ValueError, AttributeError):  # missing, damaged, not a document of ours
+        return None
+    return generation if isinstance(generation, int) and generation > 0 else None
 
 
 def resume_arguments(argv, resume=True):

@@ -1590,9 +1590,10 @@ def main(argv=None):
                     file=sys.stderr, flush=True)
                 continue
             if outcome.died() or not outcome.errors:  # else the master's own error line said what is saved
-                if saved:
+                if saved:  # the generation that the file named holds; --resume takes the checkpoint, as new or newer
                     what = "generation %d is saved in %s; continue with: %s" % (
-                        saved - 1, paths["current"], mpi_launch.continue_command(argv, script))
+                        (mpi_launch.generations_in_mean_file(paths["current"]) or saved) - 1, paths["current"],
+                        mpi_launch.continue_command(argv, script))
                 else:
                     what = "no generation was saved; start again with: %s" % mpi_launch.continue_command(
                         argv, script, resume=False)

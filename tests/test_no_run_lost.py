@@ -57,6 +57,24 @@ def saved_run(tmp_path_factory):
     return log_dir, run_files.read_checkpoint(str(log_dir / (NAME + ".state.pkl")))
 
 
+def test_the_launcher_counts_the_generations_of_the_mean_file_it_names(tmp_path, saved_run):
+    """The launcher's message after a failure names NAME.json and the generation in it: the checkpoint's count when
+    both are whole, and the file's own when a kill fell between the checkpoint and it (one generation behind)."""
+    import mpi_launch
+
+    saved_dir, _ = saved_run
+    current = str(saved_dir / (NAME + ".json"))
+    assert mpi_launch.generations_in_mean_file(current) == mpi_launch.saved_generations(
+        str(saved_dir / (NAME + ".state.pkl"))) == 2
+    behind = load(saved_dir, NAME, ".json")
+    behind["generation"] = 1
+    run_files.write_json(str(tmp_path / "behind.json"), behind)
+    assert mpi_launch.generations_in_mean_file(str(tmp_path / "behind.json")) == 1
+    (tmp_path / "torn.json").write_bytes(open(current, "rb").read()[:100])
+    assert mpi_launch.generations_in_mean_file(str(tmp_path / "torn.json")) is None
+    assert mpi_launch.generations_in_mean_file(str(tmp_path / "missing.json")) is None
+
+
 class CreatesAFile:
     """What a hostile checkpoint would hold: unpickling it opens (creates) a file."""
 
