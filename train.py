@@ -1000,7 +1000,7 @@ class RunRecord:
         self.synced_at = -math.inf  # when the journal and checkpoint were last synced to disk
         self.aside_directory = os.path.join(settings.log_dir, settings.run_name + ".replaced")  # --fresh
         self.versions = package_versions()
-        self._settings_dict = (None, None, None)  # (the Settings, it as a dict, the game as a dict)
+        self._as_dicts = (None, None, None)  # (the Settings, it as a dict, the game as a dict)
 
     def replaceable_places(self):
         """Every file the run writes, each with its name in the directory --fresh sets the old ones aside in."""
@@ -1031,17 +1031,17 @@ class RunRecord:
         self.best_at_stop = saved.get("best_at_stop")
         self.train_steps_total = (self.history_rows[-1]["train_steps_total"] or 0) if self.history_rows else 0
 
-    def settings_dict(self):
-        """The run's settings as a dict, built once per Settings (every save writes them twice)."""
-        if self._settings_dict[0] is not self.settings:
-            self._settings_dict = (self.settings, dataclasses.asdict(self.settings), dataclasses.asdict(self.game))
-        return self._settings_dict[1]
+    def settings_and_game_dicts(self):
+        """The run's settings and its game as dicts, built once per Settings (every save writes them)."""
+        if self._as_dicts[0] is not self.settings:
+            self._as_dicts = (self.settings, dataclasses.asdict(self.settings), dataclasses.asdict(self.game))
+        return self._as_dicts[1:]
 
     def describe(self, evolution):
-        settings = self.settings_dict()
+        settings, game = self.settings_and_game_dicts()
         return {
             "run": self.settings.run_name,
-            "game": self._settings_dict[2],
+            "game": game,
             "param_count": self.game.param_count,
             "settings": settings,
             "generations_completed": evolution.generation,
@@ -1122,7 +1122,7 @@ class RunRecord:
             run_files.sync_file(self.paths["journal"])
             self.synced_at = time.monotonic()
         run_files.write_checkpoint(self.paths["checkpoint"], sync=sync, checkpoint={
-            "settings": self.settings_dict(), "evolution": evolution_pickle,
+            "settings": self.settings_and_game_dicts()[0], "evolution": evolution_pickle,
             "rows": {"history": len(self.history_rows), "evaluations": len(self.evaluation_rows)},
             "elapsed_s": elapsed_s, "best_at_stop": self.best_at_stop, "resumed_at": self.resumed_at})
         self.saved_generations = evolution.generation
