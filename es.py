@@ -777,7 +777,8 @@ class OptimizerSpec:
         object.__setattr__(self, "presets", types.MappingProxyType(dict(self.presets)))  # read-only
 
 
-_MEAN_FOLLOWING = frozenset({"sigma_decay", "update_rule", "learning_rate", "learning_rate_limit"})
+_MEAN_FOLLOWING = frozenset({"sigma_decay", "update_rule", "learning_rate", "learning_rate_decay",
+                             "learning_rate_limit"})
 
 # The one list of optimizers: train.py's -o choices, its checks of which flag applies to which
 # optimizer, and the README's table all read it.

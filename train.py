@@ -54,7 +54,8 @@ import run_log
 # The settings that are optimizer options (es.OPTIMIZERS says which optimizer takes which), by the
 # option's name in es.py; weight_decay and sigma_init every optimizer takes.
 OPTIMIZER_OPTION_SETTINGS = {"sigma_decay": "sigma_decay", "antithetic": "antithetic", "cma_diagonal": "diagonal",
-                             "update_rule": "update_rule", "learning_rate": "learning_rate"}
+                             "update_rule": "update_rule", "learning_rate": "learning_rate",
+                             "learning_rate_decay": "learning_rate_decay", "learning_rate_limit": "learning_rate_limit"}
 TRAIN_STREAM, EVAL_STREAM = 0, 1
 JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
 # Short episodes travel several to a message (JobDispatcher.batch_size): rank 0 spends about MESSAGE_COST_S of CPU
@@ -135,6 +136,11 @@ class Settings:
         "choices": tuple(es.UPDATE_RULES), "help": "how pepg and openes move the mean: adam (default), sgd, clipup"})
     learning_rate: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "step size of the mean for pepg and openes (clipup's max speed is twice it); optimizer default if unset"})
+    learning_rate_decay: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "pepg and openes multiply the learning rate by this after each generation while it is above "
+                "--learning_rate_limit; optimizer default (1: constant) if unset"})
+    learning_rate_limit: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "the rate below which --learning_rate_decay stops; --learning_rate if unset and it is given"})
     cma_diagonal: bool = dataclasses.field(default=False, metadata={
         "help": "separable (diagonal) CMA-ES at any size: learns faster, costs O(n); automatic above 1000 parameters"})
     common_seeds: bool = dataclasses.field(default=False, metadata={
@@ -406,8 +412,12 @@ def check_values(settings):
         raise UsageError("--eval_steps must be 0 (evaluate only at the stop) or more, got %d" % settings.eval_steps)
     if settings.steps is not None and settings.steps < 1:
         raise UsageError("--steps must be at least 1 environment step, got %d" % settings.steps)
-    if settings.learning_rate is not None and not LEARNING_RATE_RANGE[0] <= settings.learning_rate <= LEARNING_RATE_RANGE[1]:
-        raise UsageError("--learning_rate must be from %g to %g, got %s" % (*LEARNING_RATE_RANGE, settings.learning_rate))
+    for name in ("learning_rate", "learning_rate_limit"):
+        value = getattr(settings, name)
+        if value is not None and not LEARNING_RATE_RANGE[0] <= value <= LEARNING_RATE_RANGE[1]:
+            raise UsageError("--%s must be from %g to %g, got %s" % (name, *LEARNING_RATE_RANGE, value))
+    if settings.learning_rate_decay is not None and not 0 < settings.learning_rate_decay <= 1:
+        raise UsageError("--learning_rate_decay must be in (0, 1], got %s" % settings.learning_rate_decay)
     for name, option in OPTIMIZER_OPTION_SETTINGS.items():
         if getattr(settings, name) != SETTING_DEFAULTS[name] and option not in es.OPTIMIZERS[settings.optimizer].accepts:
             takers = [spec.name for spec in es.OPTIMIZERS.values() if option in spec.accepts]
@@ -671,8 +681,8 @@ def optimizer_options(settings):
     """The optimizer options the settings choose (unset ones are left to es.py's presets)."""
     options = {option: getattr(settings, name) for name, option in OPTIMIZER_OPTION_SETTINGS.items()
                if getattr(settings, name) != SETTING_DEFAULTS[name]}
-    if "learning_rate" in options:
-        options["learning_rate_limit"] = options["learning_rate"]  # a constant rate: no decay toward a limit
+    if "learning_rate" in options and "learning_rate_limit" not in options:
+        options["learning_rate_limit"] = options["learning_rate"]  # no decay below the rate given
     return options
 
 

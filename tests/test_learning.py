@@ -171,6 +171,23 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     assert not plain.obs_norm and plain.hidden is None and plain.run_name == "cartpole_swingup.cma.1.32"
 
 
+def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay():
+    import numpy as np
+
+    def rates(*flags):
+        settings = train.parse_settings(["cartpole_swingup", "-o", "pepg", "--learning_rate", "0.04"] + list(flags))
+        evolution = train.new_evolution(settings, train.check_values(settings))
+        seen = []
+        for _ in range(4):
+            evolution.candidates()
+            evolution.conclude(np.arange(settings.popsize, dtype=float), None, -1, retrain=False)
+            seen.append(evolution.optimizer.learning_rate)
+        return seen
+
+    assert rates() == [0.04] * 4
+    assert rates("--learning_rate_decay", "0.5", "--learning_rate_limit", "0.01") == [0.02, 0.01, 0.01, 0.01]
+
+
 @pytest.mark.parametrize("arguments, message", [
     (["cartpole_swingup", "--remove_alive_bonus"], "pays no alive bonus"),
     (["bullet_hopper", "--remove_alive_bonus", "1.5"], "expected a fraction from 0 to 1"),
@@ -179,6 +196,9 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     (["cartpole_swingup", "-o", "cma", "--update_rule", "clipup"], "does not apply to -o cma; it applies to -o pepg, -o openes"),
     (["cartpole_swingup", "-o", "pepg", "--learning_rate", "0"], "--learning_rate must be from 1e-09 to 1000"),
     (["cartpole_swingup", "--steps", "0"], "--steps must be at least 1"),
+    (["cartpole_swingup", "-o", "pepg", "--learning_rate_decay", "1.5"], "--learning_rate_decay must be in (0, 1]"),
+    (["cartpole_swingup", "-o", "pepg", "--learning_rate_limit", "-1"], "--learning_rate_limit must be from 1e-09"),
+    (["cartpole_swingup", "-o", "cma", "--learning_rate_decay", "0.99"], "does not apply to -o cma"),
     (["cartpole_swingup", "--activation", "swish"], "invalid choice"),
     (["cartpole_swingup", "--progress_weight", "3"], "is not one of pybullet's walkers"),
     (["bullet_hopper", "--train_max_steps", "0"], "--train_max_steps must be at least 1"),
