@@ -140,7 +140,7 @@ class Settings:
         "help": "pepg and openes multiply the learning rate by this after each generation while it is above "
                 "--learning_rate_limit; optimizer default (1: constant) if unset"})
     learning_rate_limit: Optional[float] = dataclasses.field(default=None, metadata={
-        "help": "the rate below which --learning_rate_decay stops; --learning_rate if unset and it is given"})
+        "help": "the rate below which --learning_rate_decay stops (needed with it)"})
     cma_diagonal: bool = dataclasses.field(default=False, metadata={
         "help": "separable (diagonal) CMA-ES at any size: learns faster, costs O(n); automatic above 1000 parameters"})
     common_seeds: bool = dataclasses.field(default=False, metadata={
@@ -423,6 +423,9 @@ def check_values(settings):
             takers = [spec.name for spec in es.OPTIMIZERS.values() if option in spec.accepts]
             raise UsageError("--%s does not apply to -o %s; it applies to %s" % (
                 name, settings.optimizer, ", ".join("-o " + taker for taker in takers)))
+    if settings.learning_rate_decay not in (None, 1.0) and settings.learning_rate_limit is None:
+        raise UsageError("--learning_rate_decay needs --learning_rate_limit, the rate where the decay stops "
+                         "(else it would stop at once, at the optimizer's preset or at --learning_rate)")
     for name in positive:
         if getattr(settings, name) < 1:
             raise UsageError("--%s must be at least 1, got %d" % (name, getattr(settings, name)))

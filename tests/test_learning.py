@@ -199,6 +199,7 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["cartpole_swingup", "-o", "pepg", "--learning_rate_decay", "1.5"], "--learning_rate_decay must be in (0, 1]"),
     (["cartpole_swingup", "-o", "pepg", "--learning_rate_limit", "-1"], "--learning_rate_limit must be from 1e-09"),
     (["cartpole_swingup", "-o", "cma", "--learning_rate_decay", "0.99"], "does not apply to -o cma"),
+    (["cartpole_swingup", "-o", "pepg", "--learning_rate_decay", "0.99"], "--learning_rate_decay needs --learning_rate_limit"),
     (["cartpole_swingup", "--activation", "swish"], "invalid choice"),
     (["cartpole_swingup", "--progress_weight", "3"], "is not one of pybullet's walkers"),
     (["bullet_hopper", "--train_max_steps", "0"], "--train_max_steps must be at least 1"),
