@@ -416,16 +416,11 @@ def check_values(settings):
         value = getattr(settings, name)
         if value is not None and not LEARNING_RATE_RANGE[0] <= value <= LEARNING_RATE_RANGE[1]:
             raise UsageError("--%s must be from %g to %g, got %s" % (name, *LEARNING_RATE_RANGE, value))
-    if settings.learning_rate_decay is not None and not 0 < settings.learning_rate_decay <= 1:
-        raise UsageError("--learning_rate_decay must be in (0, 1], got %s" % settings.learning_rate_decay)
     for name, option in OPTIMIZER_OPTION_SETTINGS.items():
         if getattr(settings, name) != SETTING_DEFAULTS[name] and option not in es.OPTIMIZERS[settings.optimizer].accepts:
             takers = [spec.name for spec in es.OPTIMIZERS.values() if option in spec.accepts]
             raise UsageError("--%s does not apply to -o %s; it applies to %s" % (
                 name, settings.optimizer, ", ".join("-o " + taker for taker in takers)))
-    if settings.learning_rate_decay not in (None, 1.0) and settings.learning_rate_limit is None:
-        raise UsageError("--learning_rate_decay needs --learning_rate_limit, the rate where the decay stops "
-                         "(else it would stop at once, at the optimizer's preset or at --learning_rate)")
     for name in positive:
         if getattr(settings, name) < 1:
             raise UsageError("--%s must be at least 1, got %d" % (name, getattr(settings, name)))
@@ -433,8 +428,13 @@ def check_values(settings):
         raise UsageError("the population n x t must be at least 2: raise -n or -t")
     if not SIGMA_INIT_RANGE[0] <= settings.sigma_init <= SIGMA_INIT_RANGE[1]:
         raise UsageError("--sigma_init must be from %g to %g, got %s" % (*SIGMA_INIT_RANGE, settings.sigma_init))
-    if settings.sigma_decay is not None and not 0 < settings.sigma_decay <= 1:
-        raise UsageError("--sigma_decay must be in (0, 1], got %s" % settings.sigma_decay)
+    for name in ("sigma_decay", "learning_rate_decay"):  # per-generation factors
+        factor = getattr(settings, name)
+        if factor is not None and not 0 < factor <= 1:
+            raise UsageError("--%s must be in (0, 1], got %s" % (name, factor))
+    if settings.learning_rate_decay not in (None, 1.0) and settings.learning_rate_limit is None:
+        raise UsageError("--learning_rate_decay needs --learning_rate_limit, the rate where the decay stops "
+                         "(else it would stop at once, at the optimizer's preset or at --learning_rate)")
     if settings.weight_decay is not None and not (0 <= settings.weight_decay <= WEIGHT_DECAY_MAX):
         raise UsageError("--weight_decay must be from 0 to %g, got %s" % (WEIGHT_DECAY_MAX, settings.weight_decay))
     if settings.generations is not None and settings.generations < 1:
