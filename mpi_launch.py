@@ -71,20 +71,27 @@ def launcher_rank():
     return _first_number_in_environment(_RANK_VARIABLES)
 
 
-def handle_stop_signals_while_starting():
-    """In an MPI rank, from its first moment until the generation loop takes over: workers
-    ignore SIGINT/SIGTERM for good, and rank 0 ends at once with one line, no traceback (mpiexec
-    then ends the other ranks). Outside MPI nothing changes."""
+def handle_stop_signals_while_starting(as_command):
+    """From a process's first moment until the generation loop takes over. In an MPI rank: workers ignore
+    SIGINT/SIGTERM for good, and rank 0 ends at once with one line, no traceback (mpiexec then ends the other
+    ranks); under train.py's own launcher each rank then says so (RANK_TAKES_STOPS_LINE), and the launcher
+    holds a stop signal back until every rank has. Outside MPI, `as_command` (train.py run as a command, the
+    launcher): a stop signal ends it with one line; else (an import) nothing changes."""
     rank = launcher_rank()
     if rank is None:
+        if as_command:
+            cli.stop_quietly_while_starting()
         return
-    if launcher_world_size() >= 2 and os.environ.get(WATCH_VARIABLE) == "1":
+    watched = launcher_world_size() >= 2 and os.environ.get(WATCH_VARIABLE) == "1"
+    if watched:
         watch_this_rank(rank)
     if rank != 0:
         leave_stop_signals_to_the_master()
-        return
-    for signum in STOP_SIGNALS:
-        signal.signal(signum, _stop_while_starting)
+    else:
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, _stop_while_starting)
+    if watched:
+        os.write(2, RANK_TAKES_STOPS_NOTE.format(rank=rank).encode())
 
 
 def _stop_while_starting(_signum, _frame):
@@ -101,6 +108,10 @@ def _stop_while_starting(_signum, _frame):
 # Set by the launcher in its ranks' environment: each rank starts a watcher (watch_this_rank), whose notes
 # only the launcher reads. Under a plain mpirun nobody would read them: no watcher is started.
 WATCH_VARIABLE = "TRAIN_WATCH_RANKS"
+# What a rank started by the launcher prints once its stop signals are in place; the launcher reads it in mpiexec's
+# output, and shows none of it.
+RANK_TAKES_STOPS_NOTE = "note: rank {rank} takes stop signals\n"
+RANK_TAKES_STOPS_LINE = re.compile(r"note: rank [0-9]+ takes stop signals")
 # What a rank's watcher prints when the rank is gone without a word; the launcher reads it in mpiexec's output.
 RANK_GONE_LINE = re.compile(r"note: rank (?P<rank>[0-9]+) \(pid (?P<pid>[0-9]+)\) on host (?P<host>\S+) ended without a word")
 # "PID:FD": the write end of the pipe to the watcher of process PID. The process keeps it in its environment,
@@ -230,36 +241,18 @@ def placement_arguments(hostfile=None):
     return arguments
 
 
-# glibc's mallopt parameter M_PERTURB: with byte B, malloc fills what it hands out with B ^ 0xff.
-_MALLOC_PERTURB = -6
-_ZERO_NEW_MEMORY = 0xff
-
-
-def _glibc_mallopt():
-    """glibc's mallopt, or None where the C library is another (musl, macOS) or cannot be loaded."""
-    try:
-        os.confstr("CS_GNU_LIBC_VERSION")
-        return ctypes.CDLL(None).mallopt
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
 def start_mpi():
-    """mpi4py's MPI module, with MPI started. In a Slurm job step, what malloc hands out while MPI starts is
-    zeroed. MPICH sends the ranks' UCX addresses through PMI in buffers whose unused bytes it leaves as they
-    were, run-length coded, 1024 characters a `put` at most; Slurm's pmi2 plugin reads a PMI-1 request with
-    a single read of at most 1024 bytes. When stale heap bytes fill that padding, the `put` line outgrows the
-    read, Slurm parses the two parts as two requests ("mpi/pmi2: value not properly terminated"), and the
-    ranks abort or wait in MPI_Init for ever (every sbatch launch of cluster/slurm_check.sh under pytest did,
-    until MALLOC_PERTURB_ zeroed the memory). Zeroed padding codes short. Training runs with malloc as it was."""
-    mallopt = _glibc_mallopt() if "SLURM_STEP_ID" in os.environ else None
-    if mallopt:
-        mallopt(_MALLOC_PERTURB, _ZERO_NEW_MEMORY)
-    try:
-        from mpi4py import MPI
-    finally:
-        if mallopt:
-            mallopt(_MALLOC_PERTURB, 0)
+    """mpi4py's MPI module, with MPI started. In a Slurm job step MPICH joins the ranks through libfabric
+    (MPIR_CVAR_CH4_NETMOD=ofi, unless the user chose a network module) instead of UCX. Slurm's pmi2 plugin takes
+    each PMI-1 request from a single read of at most 1024 bytes, while MPICH publishes each rank's UCX address
+    in `put` lines that can be longer: 511 bytes a line, hex-coded, after a header of about 60, the address
+    padded to several kilobytes with whatever the heap held there. When a line outgrows the read, Slurm parses its two parts as two requests
+    ("mpi/pmi2: value not properly terminated") and the ranks abort or wait in MPI_Init for ever. libfabric's
+    address is a 16-byte socket address: every `put` line is under 100 bytes. (MPICH's PMI-2 client, whose
+    requests carry their length, is not built into the mpich wheel.)"""
+    if "SLURM_STEP_ID" in os.environ:
+        os.environ.setdefault("MPIR_CVAR_CH4_NETMOD", "ofi")
+    from mpi4py import MPI
     return MPI
 
 
@@ -357,8 +350,6 @@ def rank_environment():
 def _terminate_with_parent():
     """In the child, before exec: if the launcher dies (even by SIGKILL), mpiexec gets SIGTERM (Linux)."""
     try:
-        import ctypes
-
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass  # not Linux: the run survives its launcher, as under a plain mpiexec
@@ -375,6 +366,7 @@ class LaunchOutcome:
     hydra_exit: str = ""  # Hydra's "EXIT STRING" or "EXIT CODE" of its BAD TERMINATION block
     error_first: bool = False  # a rank's `error: ` line came before any watcher's: the job ended on purpose
     left_over: int = 0  # processes of the job still running after mpiexec ended, which the launcher ended
+    stop_said: bool = False  # a rank printed a `stopped: ` line (the master, or rank 0 while starting)
 
     def died(self):
         """`rank R on host H died (killed, signal 9)...` for the rank a watcher saw go first, unless a rank
@@ -428,8 +420,6 @@ def _set_child_subreaper():
     """Make this process the one that orphans of its descendants are handed to (Linux 3.4+): Hydra starts its
     ssh clients in sessions of their own, and one to a host that cannot be reached outlives mpiexec."""
     try:
-        import ctypes
-
         ctypes.CDLL(None, use_errno=True).prctl(36, 1)  # PR_SET_CHILD_SUBREAPER
     except (OSError, AttributeError):
         pass
@@ -468,6 +458,53 @@ def _end_left_over(children_before):
     return found
 
 
+class _StopForwarder:
+    """The launcher's stop signals (SIGINT, SIGTERM), passed on to mpiexec once every rank has said it takes them
+    (RANK_TAKES_STOPS_LINE): Hydra drops a signal that comes before it has started the ranks, and a rank
+    still in Python's start-up would die of it with a traceback. mpiexec takes a second SIGINT as "kill every
+    rank now" and passes SIGUSR1 on, so from the second signal on it gets SIGUSR1: the master stops at once,
+    but through our code. A second signal before the ranks are ready goes to mpiexec as it is (it then ends
+    them all): a rank that never gets ready cannot hold the job up. The handler may run inside start() or
+    rank_ready() on the main thread, hence the re-entrant lock, and a signal is counted sent before it is sent."""
+
+    def __init__(self, num_ranks):
+        self.num_ranks = num_ranks
+        self.lock = threading.RLock()
+        self.child = None
+        self.ranks_ready = 0
+        self.received = []
+        self.sent = 0
+
+    def start(self, child):
+        with self.lock:
+            self.child = child
+            self._send()
+
+    def receive(self, signum, _frame):
+        with self.lock:
+            self.received.append(signum)
+            self._send()
+
+    def rank_ready(self):
+        with self.lock:
+            self.ranks_ready += 1
+            self._send()
+
+    def received_any(self):
+        return bool(self.received)
+
+    def _send(self):
+        if self.child is None:
+            return
+        everyone_ready = self.ranks_ready >= self.num_ranks
+        while self.sent < len(self.received) and (everyone_ready or len(self.received) >= 2):
+            signum = self.received[self.sent]
+            if everyone_ready and self.sent:
+                signum = LATER_STOP_SIGNAL
+            self.sent += 1
+            self.child.send_signal(signum)
+
+
 def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
     """Run `command` as `num_ranks` MPI ranks and return its exit status; on the hosts of `hostfile`,
     or those the launch was otherwise given (see placement_arguments). `outcome`, a LaunchOutcome, is
@@ -486,6 +523,7 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
     _set_child_subreaper()
     children_before = set(_own_children())
 
+    stops = _StopForwarder(num_ranks)
     lock = threading.Lock()
 
     def on_line(line):
@@ -493,6 +531,11 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
             return read_line(line)
 
     def read_line(line):
+        if RANK_TAKES_STOPS_LINE.search(line):
+            stops.rank_ready()
+            return True
+        if line.startswith("stopped: "):
+            outcome.stop_said = True
         gone = RANK_GONE_LINE.search(line)
         if gone:
             outcome.gone.append((int(gone.group("rank")), gone.group("host"), int(gone.group("pid"))))
@@ -512,23 +555,16 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
                 outcome.hydra_exit = "exit code %s" % hydra.group("code")
         return False
 
-    # stdin: mpiexec would hand ours to rank 0, swallowing what a calling shell loop reads next.
-    child = subprocess.Popen(argv, env=dict(rank_environment(), **{WATCH_VARIABLE: "1"}), start_new_session=True,
-                             stdin=subprocess.DEVNULL,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=_terminate_with_parent)
-    readers = [_OutputReader(child.stdout, sys.stdout.buffer if hasattr(sys.stdout, "buffer") else sys.stdout, on_line),
-               _OutputReader(child.stderr, sys.stderr.buffer if hasattr(sys.stderr, "buffer") else sys.stderr, on_line)]
-
-    signals_forwarded = []
-
-    def forward(signum, _frame):
-        # mpiexec (Hydra) takes a second SIGINT as "kill every rank now"; SIGUSR1 it passes on, so
-        # from the second stop signal on the master hears SIGUSR1: stop at once, but through our code.
-        child.send_signal(signum if not signals_forwarded else LATER_STOP_SIGNAL)
-        signals_forwarded.append(signum)
-
-    previous = {signum: signal.signal(signum, forward) for signum in (signal.SIGINT, signal.SIGTERM)}
+    # Installed before mpiexec starts: a stop signal from here on is held until the ranks take it, never lost.
+    previous = {signum: signal.signal(signum, stops.receive) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
+        # stdin: mpiexec would hand ours to rank 0, swallowing what a calling shell loop reads next.
+        child = subprocess.Popen(argv, env=dict(rank_environment(), **{WATCH_VARIABLE: "1"}), start_new_session=True,
+                                 stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 preexec_fn=_terminate_with_parent)
+        stops.start(child)
+        readers = [_OutputReader(child.stdout, getattr(sys.stdout, "buffer", sys.stdout), on_line),
+                   _OutputReader(child.stderr, getattr(sys.stderr, "buffer", sys.stderr), on_line)]
         while True:
             try:
                 outcome.status = child.wait()
@@ -542,7 +578,7 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
         for reader in readers:
             reader.thread.join(2.0)
     finally:
-        outcome.interrupted = bool(signals_forwarded)
+        outcome.interrupted = stops.received_any()
         for signum, handler in previous.items():
             signal.signal(signum, handler)
     return outcome.status

@@ -16,9 +16,9 @@ import os
 
 import mpi_launch
 
-# From a rank's first moment, before the imports below: a Ctrl-C during start-up must not end
-# it with a traceback.
-mpi_launch.handle_stop_signals_while_starting()
+# From the first moment of a rank or of the launcher, before the imports below: a Ctrl-C during start-up
+# must not end it with a traceback.
+mpi_launch.handle_stop_signals_while_starting(as_command=__name__ == "__main__")
 
 # Ranks fill the cores already; one BLAS thread each (set before numpy loads).
 for _blas_threads_variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -1593,6 +1593,11 @@ def main(argv=None):
             if status in (0, 2) and not outcome.gone:  # done, or a usage error the master put in one line
                 return status
             saved = mpi_launch.saved_generations(paths["checkpoint"])
+            if outcome.interrupted:  # the user's stop ended the job: mpiexec ended the other ranks, none died
+                if not outcome.stop_said:  # rank 0 said nothing (a second Ctrl-C while starting)
+                    print("stopped: interrupted; %s" % saved_and_next(paths, argv, script, saved), file=sys.stderr,
+                          flush=True)
+                return 128 + signal.SIGINT
             why = outcome.died() or ("the MPI job failed (mpiexec status %d%s)" % (
                 status, "; %s" % outcome.hydra_exit if outcome.hydra_exit else ""))
             if saved and restarted < settings.restarts and not outcome.interrupted:
@@ -1603,14 +1608,7 @@ def main(argv=None):
                     file=sys.stderr, flush=True)
                 continue
             if outcome.died() or not outcome.errors:  # else the master's own error line said what is saved
-                if saved:  # the generation that the file named holds; --resume takes the checkpoint, as new or newer
-                    what = "generation %d is saved in %s; continue with: %s" % (
-                        (mpi_launch.generations_in_mean_file(paths["current"]) or saved) - 1, paths["current"],
-                        mpi_launch.continue_command(argv, script))
-                else:
-                    what = "no generation was saved; start again with: %s" % mpi_launch.continue_command(
-                        argv, script, resume=False)
-                print("error: %s; %s" % (why, what), file=sys.stderr, flush=True)
+                print("error: %s; %s" % (why, saved_and_next(paths, argv, script, saved)), file=sys.stderr, flush=True)
             return status
     except (UsageError, mpi_launch.LaunchError) as error:
         print("error: %s" % error, file=sys.stderr)
@@ -1618,6 +1616,17 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("stopped: interrupted while starting, before any generation", file=sys.stderr)
         return 130
+
+
+def saved_and_next(paths, argv, script, saved):
+    """What a run that ended before its time left on disk and the command that goes on from there; `saved`, the
+    generations in its checkpoint."""
+    if not saved:
+        return "no generation was saved; start again with: %s" % mpi_launch.continue_command(argv, script, resume=False)
+    # The generation that the file named holds; --resume takes the checkpoint, as new or one newer.
+    return "generation %d is saved in %s; continue with: %s" % (
+        (mpi_launch.generations_in_mean_file(paths["current"]) or saved) - 1, paths["current"],
+        mpi_launch.continue_command(argv, script))
 
 
 def run_rank(argv):

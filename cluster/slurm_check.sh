@@ -191,10 +191,14 @@ link_bytes() { if [ -n "$cluster" ]; then bash "$repo/cluster/netns_hosts.sh" by
 echo "srun: srun --mpi=pmi2 -N $nodes -n $ranks python train.py ..."
 link_bytes > "$work/links.before"
 status=0
+# PMI_DEBUG=1: MPICH prints every PMI request it sends, so the longest can be measured.
 until_misread "$work/srun.out" timeout 120 "${head[@]}" srun --mpi=pmi2 --kill-on-bad-exit=1 -N "$nodes" -n "$ranks" \
-    python train.py "${args[@]}" --log_dir "$work/srun" || status=$?
+    --export=ALL,PMI_DEBUG=1 python train.py "${args[@]}" --log_dir "$work/srun" || status=$?
 [ "$status" = 10 ] && fail "srun run: $misread"
 [ "$status" = 0 ] || fail "srun run, exit $status: $(tail -n 5 "$work/srun.out")"
+longest=$(sed -n 's/^.*send to fd=[0-9]* pmi: \(cmd=.*\)$/\1/p' "$work/srun.out" | awk '{ n = length($0) + 1; if (n > m) m = n } END { print m + 0 }')
+echo "srun: the longest PMI request was $longest bytes (Slurm's pmi2 plugin reads 1024 at a time)"
+[ "$longest" -lt 1024 ] || fail "srun run: a PMI request of $longest bytes, longer than Slurm's read: $misread"
 if [ -n "$cluster" ]; then
     link_bytes | paste -d ' ' - "$work/links.before" |
         awk '{ printf "srun: %s-%s link carried %d bytes\n", $1, $2, $3 + $4 - $7 - $8 }'

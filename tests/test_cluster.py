@@ -176,5 +176,7 @@ def test_slurm_across_the_hosts_trains_the_same_run(cluster, tmp_path):
     hosts, and MPI's bytes cross the h2-h3 link (where neither Slurm's nor Hydra's control traffic goes)."""
     output = run_slurm_check("--hosts", cluster, tmp_path / "slurm")
     assert slurm_layouts(output) == {mode: RANKS_PER_HOST for mode in ("srun", "sbatch", "alloc")}, output
+    # Under Slurm MPICH runs over libfabric (mpi_launch.start_mpi), whose start-up moves about 4 kB between two
+    # workers' hosts, against UCX's 34 kB; an srun job that does not start MPI moves nothing across that link.
     crossed = int(output.split("srun: h2-h3 link carried ")[1].split()[0])
-    assert crossed > 4096, output
+    assert crossed > 1024, output

@@ -303,14 +303,19 @@ def processes_mentioning(text):
     return still_running(found)
 
 
-@pytest.mark.parametrize("delay_s", [0.3, 0.7, 1.1])
+@pytest.mark.parametrize("delay_s", [0.1, 0.3, 0.7, 1.1])
 def test_ctrl_c_while_starting_ends_every_rank(tmp_path, delay_s):
-    # Wherever start-up the signal lands (the launcher's checks, the ranks' imports, MPI's
-    # start), the whole job ends at once: no rank is left waiting for one that is gone.
+    # Wherever start-up the signal lands (the launcher's imports and checks, mpiexec starting the ranks, their
+    # imports, MPI's start), the whole job ends at once with one `stopped:` line: no rank is left waiting for
+    # one that is gone, no traceback, and no rank is said to have died. (In CI a signal that reached mpiexec
+    # before it had started the ranks was lost, and the run trained on.)
     process = start_train([GAME, "-n", "2", "-t", "4"], tmp_path)
     time.sleep(delay_s)
     process.send_signal(signal.SIGINT)
-    process.communicate(timeout=30)
+    _, stderr = process.communicate(timeout=30)
+    said = [line for line in stderr.splitlines() if line.startswith(("stopped:", "error:", "Traceback"))]
+    assert len(said) == 1 and said[0].startswith("stopped: interrupted"), stderr
+    assert process.returncode in (0, 130), stderr  # 0: the master's loop had begun, and it saved and stopped
     deadline = time.monotonic() + 10
     while processes_mentioning(str(tmp_path)) and time.monotonic() < deadline:
         time.sleep(0.2)
