@@ -71,16 +71,13 @@ def launcher_rank():
     return _first_number_in_environment(_RANK_VARIABLES)
 
 
-def handle_stop_signals_while_starting(as_command):
-    """From a process's first moment until the generation loop takes over. In an MPI rank: workers ignore
-    SIGINT/SIGTERM for good, and rank 0 ends at once with one line, no traceback (mpiexec then ends the other
-    ranks); under train.py's own launcher each rank then says so (RANK_TAKES_STOPS_LINE), and the launcher
-    holds a stop signal back until every rank has. Outside MPI, `as_command` (train.py run as a command, the
-    launcher): a stop signal ends it with one line; else (an import) nothing changes."""
+def handle_stop_signals_while_starting():
+    """In an MPI rank, from its first moment until the generation loop takes over: workers ignore SIGINT/SIGTERM
+    for good, and rank 0 ends at once with one line, no traceback (mpiexec then ends the other ranks). Under
+    train.py's own launcher each rank then says so (RANK_TAKES_STOPS_LINE), and the launcher holds a stop
+    signal back until every rank has. Outside MPI nothing changes."""
     rank = launcher_rank()
     if rank is None:
-        if as_command:
-            cli.stop_quietly_while_starting()
         return
     watched = launcher_world_size() >= 2 and os.environ.get(WATCH_VARIABLE) == "1"
     if watched:
@@ -111,7 +108,7 @@ WATCH_VARIABLE = "TRAIN_WATCH_RANKS"
 # What a rank started by the launcher prints once its stop signals are in place; the launcher reads it in mpiexec's
 # output, and shows none of it.
 RANK_TAKES_STOPS_NOTE = "note: rank {rank} takes stop signals\n"
-RANK_TAKES_STOPS_LINE = re.compile(r"note: rank [0-9]+ takes stop signals")
+RANK_TAKES_STOPS_LINE = re.compile(r"note: rank (?P<rank>[0-9]+) takes stop signals")
 # What a rank's watcher prints when the rank is gone without a word; the launcher reads it in mpiexec's output.
 RANK_GONE_LINE = re.compile(r"note: rank (?P<rank>[0-9]+) \(pid (?P<pid>[0-9]+)\) on host (?P<host>\S+) ended without a word")
 # "PID:FD": the write end of the pipe to the watcher of process PID. The process keeps it in its environment,
@@ -471,7 +468,7 @@ class _StopForwarder:
         self.num_ranks = num_ranks
         self.lock = threading.RLock()
         self.child = None
-        self.ranks_ready = 0
+        self.ranks_ready = set()  # a rank may say it twice (train.py runs as __main__, then is imported as train)
         self.received = []
         self.sent = 0
 
@@ -485,9 +482,9 @@ class _StopForwarder:
             self.received.append(signum)
             self._send()
 
-    def rank_ready(self):
+    def rank_ready(self, rank):
         with self.lock:
-            self.ranks_ready += 1
+            self.ranks_ready.add(rank)
             self._send()
 
     def received_any(self):
@@ -496,7 +493,7 @@ class _StopForwarder:
     def _send(self):
         if self.child is None:
             return
-        everyone_ready = self.ranks_ready >= self.num_ranks
+        everyone_ready = len(self.ranks_ready) >= self.num_ranks
         while self.sent < len(self.received) and (everyone_ready or len(self.received) >= 2):
             signum = self.received[self.sent]
             if everyone_ready and self.sent:
@@ -531,8 +528,9 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
             return read_line(line)
 
     def read_line(line):
-        if RANK_TAKES_STOPS_LINE.search(line):
-            stops.rank_ready()
+        ready = RANK_TAKES_STOPS_LINE.search(line)
+        if ready:
+            stops.rank_ready(int(ready.group("rank")))
             return True
         if line.startswith("stopped: "):
             outcome.stop_said = True

@@ -14,11 +14,16 @@ is the same whatever the layout.
 
 import os
 
+import cli
+
+# From the first moment of the launcher or a rank, before the slower imports below: a Ctrl-C during start-up
+# ends it with one line, never a traceback. Then a rank's own handling takes over.
+if __name__ == "__main__":
+    cli.stop_quietly_while_starting()
+
 import mpi_launch
 
-# From the first moment of a rank or of the launcher, before the imports below: a Ctrl-C during start-up
-# must not end it with a traceback.
-mpi_launch.handle_stop_signals_while_starting(as_command=__name__ == "__main__")
+mpi_launch.handle_stop_signals_while_starting()
 
 # Ranks fill the cores already; one BLAS thread each (set before numpy loads).
 for _blas_threads_variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
