@@ -240,13 +240,14 @@ def placement_arguments(hostfile=None):
 
 def start_mpi():
     """mpi4py's MPI module, with MPI started. In a Slurm job step MPICH joins the ranks through libfabric
-    (MPIR_CVAR_CH4_NETMOD=ofi, unless the user chose a network module) instead of UCX. Slurm's pmi2 plugin takes
-    each PMI-1 request from a single read of at most 1024 bytes, while MPICH publishes each rank's UCX address
-    in `put` lines that can be longer: 511 bytes a line, hex-coded, after a header of about 60, the address
-    padded to several kilobytes with whatever the heap held there. When a line outgrows the read, Slurm parses its two parts as two requests
-    ("mpi/pmi2: value not properly terminated") and the ranks abort or wait in MPI_Init for ever. libfabric's
-    address is a 16-byte socket address: every `put` line is under 100 bytes. (MPICH's PMI-2 client, whose
-    requests carry their length, is not built into the mpich wheel.)"""
+    (MPIR_CVAR_CH4_NETMOD=ofi, unless the user chose a network module) instead of UCX. Slurm's pmi2 plugin
+    takes each PMI-1 request from a single read of at most 1024 bytes, while MPICH publishes each rank's UCX
+    address in `put` lines that can be longer: 511 bytes a line, hex-coded, after a header of about 60, the
+    address padded to several kilobytes with whatever the heap held there. When a line outgrows the read,
+    Slurm parses its two parts as two requests ("mpi/pmi2: value not properly terminated") and the ranks
+    abort or wait in MPI_Init for ever. libfabric's address is a 16-byte socket address: the longest request
+    is then 65 bytes (cluster/slurm_check.sh measures it). MPICH's PMI-2 client, whose requests carry their
+    length, does not start with the mpich wheel (MPIR_CVAR_PMI_VERSION=2 fails in MPIR_pmi_init)."""
     if "SLURM_STEP_ID" in os.environ:
         os.environ.setdefault("MPIR_CVAR_CH4_NETMOD", "ofi")
     from mpi4py import MPI
