@@ -1605,7 +1605,7 @@ def main(argv=None):
                 return 128 + signal.SIGINT
             why = outcome.died() or ("the MPI job failed (mpiexec status %d%s)" % (
                 status, "; %s" % outcome.hydra_exit if outcome.hydra_exit else ""))
-            if saved and restarted < settings.restarts and not outcome.interrupted:
+            if saved and restarted < settings.restarts:
                 restarted += 1
                 command = mpi_launch.resume_arguments(argv)
                 print("restart %d of %d: %s; resuming after generation %d: %s" % (
