@@ -185,13 +185,99 @@ def _row_generator(generation_seed, row):
     return np.random.default_rng(np.random.SeedSequence([generation_seed, row]))
 
 
+# numpy's SeedSequence hashing (M. O'Neill's seed_seq design, pool of 4 words) and PCG64's seeding from
+# it, in the constants numpy documents in numpy/random/bit_generator.pyx and pcg64.h.
+_MASK32, _MASK128 = 0xFFFFFFFF, (1 << 128) - 1
+_HASH_INIT_A, _HASH_MULT_A, _HASH_INIT_B, _HASH_MULT_B = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
+_MIX_MULT_L, _MIX_MULT_R = 0xCA01F9DD, 0x4973F715
+_SEED_POOL_WORDS = 4
+_PCG64_MULTIPLIER = 0x2360ED051FC65DA44385DF649FCCF645
+
+
+def _uint32_words(value):
+    """A non-negative int as SeedSequence reads it: 32-bit words, least significant first, at least one."""
+    words = [value & _MASK32]
+    value >>= 32
+    while value:
+        words.append(value & _MASK32)
+        value >>= 32
+    return words
+
+
+def _pcg64_row_states(generation_seed, num_rows):
+    """(state, inc) of ``PCG64(SeedSequence([generation_seed, row]))`` for rows 0..num_rows-1: the hashing
+    done on arrays across the rows (its constants never depend on the data), so the seeding costs about a
+    microsecond a row instead of the 15 of building each SeedSequence and bit generator. tests/test_es.py
+    checks it against numpy's own, and every candidate(j) rebuilds its row through numpy's."""
+    shifts = np.uint32(16)
+    hash_constant = _HASH_INIT_A
+
+    def hash_mix(words):
+        nonlocal hash_constant
+        words = words ^ np.uint32(hash_constant)
+        hash_constant = (hash_constant * _HASH_MULT_A) & _MASK32
+        words = words * np.uint32(hash_constant)
+        return words ^ (words >> shifts)
+
+    def mix(x, y):
+        mixed = x * np.uint32(_MIX_MULT_L) - y * np.uint32(_MIX_MULT_R)
+        return mixed ^ (mixed >> shifts)
+
+    rows = np.arange(num_rows, dtype=np.uint32)
+    entropy = [np.full(num_rows, word, dtype=np.uint32) for word in _uint32_words(generation_seed)] + [rows]
+    if len(entropy) > _SEED_POOL_WORDS:
+        raise ValueError("generation_seed must be below 2**96")
+    zeros = np.zeros(num_rows, dtype=np.uint32)
+    pool = [hash_mix(entropy[i] if i < len(entropy) else zeros) for i in range(_SEED_POOL_WORDS)]
+    for source in range(_SEED_POOL_WORDS):
+        for target in range(_SEED_POOL_WORDS):
+            if source != target:
+                pool[target] = mix(pool[target], hash_mix(pool[source]))
+    # generate_state(4, np.uint64): 8 words from the pool in turn, paired little-endian into 4 uint64s.
+    hash_constant = _HASH_INIT_B
+    words = []
+    for i in range(8):
+        word = pool[i % _SEED_POOL_WORDS] ^ np.uint32(hash_constant)
+        hash_constant = (hash_constant * _HASH_MULT_B) & _MASK32
+        word = word * np.uint32(hash_constant)
+        words.append((word ^ (word >> shifts)).astype(np.uint64))
+    seed_high, seed_low, sequence_high, sequence_low = (
+        (words[2 * k] | (words[2 * k + 1] << np.uint64(32))).tolist() for k in range(4))
+    states = []
+    for state_high, state_low, increment_high, increment_low in zip(seed_high, seed_low, sequence_high, sequence_low):
+        # pcg64_set_seed: inc = 2 * initseq + 1; state = (inc + initstate) * multiplier + inc, modulo 2**128
+        increment = (((increment_high << 64) | increment_low) << 1 | 1) & _MASK128
+        state = ((((increment + ((state_high << 64) | state_low)) & _MASK128) * _PCG64_MULTIPLIER + increment)
+                 & _MASK128)
+        states.append((state, increment))
+    return states
+
+
+class _RowStreams:
+    """The stream of each row of one generation, as _row_generator gives it, for many rows at once:
+    one Generator whose PCG64 is set to the row's seeded state (``generator(row)``, valid until the next
+    call). At popsize 256 this takes a PEPG ask from about 25 to about 10 microseconds a row, most of
+    which is then drawing the normals; every rank asks every generation."""
+
+    def __init__(self, generation_seed, num_rows):
+        self._states = _pcg64_row_states(generation_seed, num_rows)
+        self._bit_generator = np.random.PCG64(0)
+        self._generator = np.random.Generator(self._bit_generator)
+
+    def generator(self, row):
+        state, increment = self._states[row]
+        self._bit_generator.state = {"bit_generator": "PCG64", "state": {"state": state, "inc": increment},
+                                     "has_uint32": 0, "uinteger": 0}
+        return self._generator
+
+
 def _standard_normal_rows(generation_seed, num_rows, num_params, antithetic=False):
-    """Row r from row r's own stream, so any row can be rebuilt alone (measured at popsize 256: about
-    2-3 ms a generation more than one block draw at n=100, nothing at n>=1000); `antithetic`: then the
-    same rows negated, below them."""
+    """Row r from row r's own stream, so any row can be rebuilt alone; `antithetic`: then the same rows
+    negated, below them."""
     noise = np.empty((2 * num_rows if antithetic else num_rows, num_params))
+    streams = _RowStreams(generation_seed, num_rows)
     for row in range(num_rows):
-        _row_generator(generation_seed, row).standard_normal(out=noise[row])
+        streams.generator(row).standard_normal(out=noise[row])
     if antithetic:
         np.negative(noise[:num_rows], out=noise[num_rows:])
     return noise
@@ -709,8 +795,7 @@ class SimpleGA(EvolutionStrategy):
         self.elite_params = np.tile(_initial_mean(x0, self.num_params), (self.elite_popsize, 1))
         self.elite_fitness = None  # unknown until the first tell(), or after set_mu()
 
-    def _row_randomness(self, generation_seed, row):
-        generator = _row_generator(generation_seed, row)
+    def _row_randomness(self, generator):
         parents = generator.integers(0, self.elite_popsize, size=2)
         take_second = generator.random(self.num_params) < 0.5
         noise = generator.standard_normal(self.num_params)
@@ -724,12 +809,13 @@ class SimpleGA(EvolutionStrategy):
         parents = np.empty((self.popsize, 2), dtype=np.int64)
         take_second = np.empty((self.popsize, self.num_params), dtype=bool)
         noise = np.empty((self.popsize, self.num_params))
+        streams = _RowStreams(generation_seed, self.popsize)
         for row in range(self.popsize):
-            parents[row], take_second[row], noise[row] = self._row_randomness(generation_seed, row)
+            parents[row], take_second[row], noise[row] = self._row_randomness(streams.generator(row))
         return self._child(parents, take_second, noise), None
 
     def _rebuild(self, index):
-        return self._child(*self._row_randomness(self.generation_seed, index))
+        return self._child(*self._row_randomness(_row_generator(self.generation_seed, index)))
 
     def _update(self, fitness, finite):
         # Below every real fitness, even across generations: a failed row never displaces an elite.

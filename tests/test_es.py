@@ -234,6 +234,19 @@ def test_candidate_for_pepg_average_baseline_and_plain_openes():
         assert np.array_equal(rebuilt, solutions)
 
 
+def test_row_streams_match_numpys_own_seeding():
+    """The ask seeds all its rows at once; each must start where numpy's SeedSequence([seed, row]) and
+    PCG64 start it, for generation seeds of one and two 32-bit words."""
+    draw = np.random.default_rng(7)
+    seeds = [0, 1, 2**32 - 1, 2**32, 2**64 - 1] + [int(draw.integers(0, 2**64, dtype=np.uint64)) >> shift
+                                                   for shift in (0, 20, 40)]
+    for seed in seeds:
+        streams = es._RowStreams(seed, 40)
+        for row in (0, 1, 17, 39):
+            assert streams.generator(row).bit_generator.state == np.random.PCG64(np.random.SeedSequence([seed, row])).state
+            assert np.array_equal(streams.generator(row).standard_normal(5), es._row_generator(seed, row).standard_normal(5))
+
+
 def test_generation_seed_changes_each_ask():
     solver = FACTORIES["pepg"]()
     seeds = set()
