@@ -65,9 +65,12 @@ TRAIN_STREAM, EVAL_STREAM = 0, 1
 JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
 # Short episodes travel several to a message (JobDispatcher.batch_size): rank 0 spends about MESSAGE_COST_S of CPU
 # on a job of one candidate and its result (bench/master.py), and batches so that this is at most MASTER_LOAD_TARGET
-# of its time: 64 workers on 40 ms episodes get 4 candidates a message, 2 workers one unless episodes take under 4 ms.
+# of its time: 64 workers on 40 ms episodes (170 ms when they share 2 cores) get their share of 4 candidates in one
+# message, 2 workers one unless episodes take under 20 ms. (At 5% the 170 ms episodes went one or two to a message,
+# and rank 0 spent 81 and 99 microseconds a candidate against 65-80 at 1%, in 463-580 ms generations against
+# 461-562: bench/master.py, alternating runs.)
 MESSAGE_COST_S = 100e-6
-MASTER_LOAD_TARGET = 0.05
+MASTER_LOAD_TARGET = 0.01
 STOP_GRACE_S = 10.0  # how long workers told to stop may take to finish the episode they are in
 SYNC_INTERVAL_S = 1.0  # how often the journal and checkpoint are synced to disk (a kill needs no sync; a power cut)
 SILENCE_CHECK_S = 0.25  # how often the master compares every worker's clocks with the timeouts

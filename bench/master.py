@@ -19,6 +19,11 @@ of a generation, and the CPU all the workers used per generation: near the cores
 (2,000 ms per second of wall time on 2 cores) the env is no longer free, and rank 0 waits for
 its share of a core with the workers.
 
+Every rank may run on every core. `--own_core` gives rank 0 a core of its own (its first allowed
+CPU; the workers get the others), as a master has on a cluster whose workers run elsewhere: its
+core is then idle between messages, and on this virtual machine each wake-up from an idle core
+costs it far more CPU than on a busy one (README). A machine with one CPU cannot pin, and says so.
+
 Length section: 2 workers, `-t 4`, OneStep-v0 (an episode of one step, no sleep: a generation
 is the trainer's own overhead) for --length_generations; from the run's .hist.json, the median
 over --window generations of the wall time between successive generations' records (elapsed_s)
@@ -64,6 +69,8 @@ def parse_args():
     parser.add_argument("--window", type=int, default=50, help="generations each median of the length run spans")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds one train.py run may take")
     parser.add_argument("--quick", action="store_true", help="toy sizes: 2 and 3 workers, 60 trivial generations")
+    parser.add_argument("--own_core", action="store_true",
+                        help="pin rank 0 to a CPU of its own and the workers to the others")
     args = parser.parse_args()
     if args.quick:
         args.workers, args.cpu_generations, args.cpu_from, args.cpu_to = [2, 3], 8, 2, 6
@@ -155,14 +162,40 @@ def progress_generation(line):
     return int(words[1]) if len(words) > 1 and words[0] == "gen" and words[1].isdigit() else None
 
 
-def follow(process, log_dir, ranks, generations, workers_at=()):
+def master_core_split():
+    """({rank 0's CPU}, {the workers' CPUs}) of the CPUs this process may use, or None with fewer than 2."""
+    cpus = sorted(os.sched_getaffinity(0))
+    return ({cpus[0]}, set(cpus[1:])) if len(cpus) > 1 else None
+
+
+def pin(pid, cpus):
+    """Every thread of `pid` onto `cpus` (threads it starts later inherit it); SystemExit if it did not hold."""
+    for thread in os.listdir("/proc/%d/task" % pid):
+        os.sched_setaffinity(int(thread), cpus)
+    if os.sched_getaffinity(pid) != cpus:
+        raise SystemExit("could not pin process %d to CPUs %s" % (pid, sorted(cpus)))
+
+
+def follow(process, log_dir, ranks, generations, workers_at=(), core_split=None):
     """Read `process`'s stdout to its end; when the progress line of one of `generations` arrives, sample
     rank 0's CPU s and the time, and at those of `workers_at` the CPU s of the `ranks` - 1 workers in all.
+    With `core_split` ({rank 0's CPUs}, {the workers' CPUs}), the ranks are pinned there as soon as all
+    have started (before the first generation's line).
 
     Returns ({generation: (rank 0's CPU s, monotonic s)}, {generation: workers' CPU s})."""
     samples, workers_cpu_s, pids = {}, {}, {}
+    pinned = core_split is None
     for line in process.stdout:
         generation = progress_generation(line)
+        if not pinned and len(pids) < ranks:
+            pids = rank_pids(log_dir)
+        if not pinned and len(pids) == ranks:
+            try:
+                for rank, pid in pids.items():
+                    pin(pid, core_split[0] if rank == 0 else core_split[1])
+            except OSError:  # a rank has gone: the run failed, which finish_train reports
+                break
+            pinned = True
         if generation not in generations:
             continue
         if len(pids) < ranks:
@@ -188,7 +221,8 @@ def measure_cpu(args, workers, log_dir):
     process = start_train(train_command(SLEEPING_GAME, args.optimizer, workers, args.cpu_generations, log_dir),
                           args.timeout)
     window = (args.cpu_from, args.cpu_to)
-    samples, workers_cpu_s = follow(process, log_dir, workers + 1, range(args.cpu_from, args.cpu_to + 1), window)
+    samples, workers_cpu_s = follow(process, log_dir, workers + 1, range(args.cpu_from, args.cpu_to + 1), window,
+                                    master_core_split() if args.own_core else None)
     finish_train(process)
     if not all(generation in samples and generation in workers_cpu_s for generation in window):
         raise SystemExit("the ranks of %s were not seen during generations %d-%d"
@@ -200,8 +234,13 @@ def measure_cpu(args, workers, log_dir):
 
 
 def cpu_section(args, temporary):
-    print("rank 0's CPU per generation, %s, -o %s -t %d, generations %d-%d of %d"
-          % (SLEEPING_GAME, args.optimizer, TRIALS, args.cpu_from, args.cpu_to, args.cpu_generations))
+    split = master_core_split()
+    placement = ("every rank on every core" if not args.own_core else
+                 "one CPU only: rank 0 shares it with the workers" if split is None else
+                 "rank 0 on CPU %s, the workers on CPU %s" % (",".join(map(str, sorted(split[0]))),
+                                                              ",".join(map(str, sorted(split[1])))))
+    print("rank 0's CPU per generation, %s, -o %s -t %d, generations %d-%d of %d, %s"
+          % (SLEEPING_GAME, args.optimizer, TRIALS, args.cpu_from, args.cpu_to, args.cpu_generations, placement))
     print("%8s %11s %12s %11s %14s %13s %20s" % ("workers", "population", "cpu ms/gen", "(mean ms)", "us/candidate",
                                                  "wall ms/gen", "workers' cpu ms/gen"))
     for workers in args.workers:

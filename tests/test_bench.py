@@ -88,6 +88,15 @@ def test_master_prints_rank_zeros_cpu_and_the_long_run_ratio():
     assert output.count("command: python ") == 3
 
 
+def test_master_can_give_rank_zero_a_core_of_its_own():
+    output = run_bench("master.py", "--quick", "--own_core", timeout=120)
+    if len(os.sched_getaffinity(0)) < 2:
+        assert "one CPU only" in output
+    else:
+        assert "rank 0 on CPU %d, the workers on CPU " % min(os.sched_getaffinity(0)) in output
+    assert len(table_rows(output, r"\s+\d+\s+\d+\s+[0-9.]+\s")) == 2
+
+
 def test_master_phases_names_where_rank_zeros_cpu_goes():
     output = run_bench("master_phases.py", "--workers", "2", "--generations", "4", timeout=120)
     assert "over 4 generations" in output

@@ -78,8 +78,9 @@ def test_a_message_carries_several_candidates_only_when_episodes_are_short():
         return dispatcher.batch_size(job)
 
     assert first_batches(64, 0.04) == 4  # 64 workers, 40 ms episodes: an even share of the generation at once
+    assert first_batches(64, 0.17) == 4  # 40 ms episodes slowed by 64 ranks on 2 cores (bench/master.py): the same
     assert first_batches(64, 1.0) == 1  # long episodes: one candidate a message, the load is balanced by demand
-    assert first_batches(2, 0.02) == 1  # 2 workers: rank 0 is idle anyway
+    assert first_batches(2, 0.03) == 1  # 2 workers: rank 0 is idle anyway
     assert first_batches(2, 1e-5) == 128  # trivial episodes: the whole share in one message
     dispatcher = train.JobDispatcher(None, range(1, 65), settings)
     assert dispatcher.batch_size(mpi_protocol.Job(0, 0, 256, 1, False, -1, "digest")) == 1  # nothing measured yet
