@@ -2,6 +2,7 @@
 
     python bench/master_phases.py --workers 64            # 64 sleeping workers, population 256, 40 generations
     python bench/master_phases.py --workers 8 --generations 20
+    python bench/master_phases.py --workers 64 --own_core  # rank 0 pinned alone, as bench/master.py --own_core
 
 Starts `mpiexec -n WORKERS+1` on this file with train.py's arguments for bench/master.py's
 CPU section (SleepingSteps-v0, `-t 4`). In rank 0 only, before train.py runs, a few of its
@@ -86,6 +87,8 @@ def main():
     parser.add_argument("--workers", type=int, default=64)
     parser.add_argument("--generations", type=int, default=40)
     parser.add_argument("-o", "--optimizer", default="pepg")
+    parser.add_argument("--own_core", action="store_true",
+                        help="pin rank 0 to a CPU of its own and the workers to the others, once all have started")
     args = parser.parse_args()
     mpiexec = os.path.join(os.path.dirname(sys.executable), "mpiexec")
     with tempfile.TemporaryDirectory(prefix="bench-phases-") as log_dir:
@@ -93,10 +96,38 @@ def main():
                    os.path.abspath(__file__), "--rank", "bench.cpu_free_env:SleepingSteps-v0", "-o", args.optimizer,
                    "-n", str(args.workers), "-t", "4", "--generations", str(args.generations), "--eval_steps", "0",
                    "--log_dir", log_dir, "--fresh"]
-        finished = subprocess.run(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    table = finished.stderr[finished.stderr.find("rank 0, CPU per generation"):]
-    print(table if "rank 0, CPU" in table else finished.stderr, end="")
-    return finished.returncode
+        stderr = tempfile.TemporaryFile("w+")
+        process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
+        if args.own_core:
+            pin_ranks(log_dir, args.workers + 1, process)
+        process.wait()
+        stderr.seek(0)
+        output = stderr.read()
+    table = output[output.find("rank 0, CPU per generation"):]
+    print(table if "rank 0, CPU" in table else output, end="")
+    return process.returncode
+
+
+def pin_ranks(log_dir, ranks, process):
+    """bench/master.py's core split for the ranks of the run writing to `log_dir`, as soon as all have started."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import master
+
+    split = master.master_core_split()
+    if split is None:
+        print("one CPU only: rank 0 shares it with the workers", file=sys.stderr)
+        return
+    pids = {}
+    while len(pids) < ranks and process.poll() is None:
+        time.sleep(0.05)
+        pids = master.rank_pids(log_dir)
+    try:
+        for rank, pid in pids.items():
+            master.pin(pid, split[0] if rank == 0 else split[1])
+    except OSError:  # a rank is gone: the run ended or failed, which its output says
+        return
+    print("rank 0 on CPU %s, the workers on CPU %s" % (",".join(map(str, sorted(split[0]))),
+                                                       ",".join(map(str, sorted(split[1])))))
 
 
 if __name__ == "__main__":

@@ -98,9 +98,11 @@ def test_master_can_give_rank_zero_a_core_of_its_own():
 
 
 def test_master_phases_names_where_rank_zeros_cpu_goes():
-    output = run_bench("master_phases.py", "--workers", "2", "--generations", "4", timeout=120)
+    output = run_bench("master_phases.py", "--workers", "2", "--generations", "4", "--own_core", timeout=120)
+    pinned = "rank 0 on CPU %d, the workers on CPU " % min(os.sched_getaffinity(0))
+    assert (pinned if len(os.sched_getaffinity(0)) > 1 else "one CPU only") in output.splitlines()[0]
     assert "over 4 generations" in output
-    phases = {line[:28].strip(): line[28:].split() for line in output.splitlines()[2:]}
+    phases = {line[:28].strip(): line[28:].split() for line in output.splitlines()[3:]}
     assert {"ask", "conclude (tell)", "finish (results)", "poll", "finish_generation (files)"} <= set(phases)
     assert all(float(ms) >= 0 and float(calls) > 0 for ms, calls in phases.values())
     assert float(phases["conclude (tell)"][1]) == 1.0  # one update a generation
