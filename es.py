@@ -186,7 +186,7 @@ def _row_generator(generation_seed, row):
 
 
 # numpy's SeedSequence hashing (M. O'Neill's seed_seq design, pool of 4 words) and PCG64's seeding from
-# it, in the constants numpy documents in numpy/random/bit_generator.pyx and pcg64.h.
+# it, with the constants of numpy/random/bit_generator.pyx and pcg64.h.
 _MASK32, _MASK128 = 0xFFFFFFFF, (1 << 128) - 1
 _HASH_INIT_A, _HASH_MULT_A, _HASH_INIT_B, _HASH_MULT_B = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
 _MIX_MULT_L, _MIX_MULT_R = 0xCA01F9DD, 0x4973F715
@@ -207,7 +207,7 @@ def _uint32_words(value):
 def _pcg64_row_states(generation_seed, num_rows):
     """(state, inc) of ``PCG64(SeedSequence([generation_seed, row]))`` for rows 0..num_rows-1: the hashing
     done on arrays across the rows (its constants never depend on the data), so the seeding costs about a
-    microsecond a row instead of the 15 of building each SeedSequence and bit generator. tests/test_es.py
+    microsecond a row instead of the 10 of building each SeedSequence and bit generator. tests/test_es.py
     checks it against numpy's own, and every candidate(j) rebuilds its row through numpy's."""
     shifts = np.uint32(16)
     hash_constant = _HASH_INIT_A
@@ -256,8 +256,8 @@ def _pcg64_row_states(generation_seed, num_rows):
 class _RowStreams:
     """The stream of each row of one generation, as _row_generator gives it, for many rows at once:
     one Generator whose PCG64 is set to the row's seeded state (``generator(row)``, valid until the next
-    call). At popsize 256 this takes a PEPG ask from about 25 to about 10 microseconds a row, most of
-    which is then drawing the normals; every rank asks every generation."""
+    call). 128 rows of 641 normals take about 10 microseconds a row this way against 17, most of it then
+    drawing the normals; every rank asks every generation."""
 
     def __init__(self, generation_seed, num_rows):
         self._states = _pcg64_row_states(generation_seed, num_rows)
