@@ -168,6 +168,13 @@ def master_core_split():
     return ({cpus[0]}, set(cpus[1:])) if len(cpus) > 1 else None
 
 
+def placement_text(split):
+    """What `split` (master_core_split's) does, in words."""
+    if split is None:
+        return "one CPU only: rank 0 shares it with the workers"
+    return "rank 0 on CPU %s, the workers on CPU %s" % tuple(",".join(map(str, sorted(cpus))) for cpus in split)
+
+
 def pin(pid, cpus):
     """Every thread of `pid` onto `cpus` (threads it starts later inherit it); SystemExit if it did not hold."""
     for thread in os.listdir("/proc/%d/task" % pid):
@@ -234,11 +241,7 @@ def measure_cpu(args, workers, log_dir):
 
 
 def cpu_section(args, temporary):
-    split = master_core_split()
-    placement = ("every rank on every core" if not args.own_core else
-                 "one CPU only: rank 0 shares it with the workers" if split is None else
-                 "rank 0 on CPU %s, the workers on CPU %s" % (",".join(map(str, sorted(split[0]))),
-                                                              ",".join(map(str, sorted(split[1])))))
+    placement = placement_text(master_core_split()) if args.own_core else "every rank on every core"
     print("rank 0's CPU per generation, %s, -o %s -t %d, generations %d-%d of %d, %s"
           % (SLEEPING_GAME, args.optimizer, TRIALS, args.cpu_from, args.cpu_to, args.cpu_generations, placement))
     print("%8s %11s %12s %11s %14s %13s %20s" % ("workers", "population", "cpu ms/gen", "(mean ms)", "us/candidate",

@@ -114,20 +114,20 @@ def pin_ranks(log_dir, ranks, process):
     import master
 
     split = master.master_core_split()
-    if split is None:
-        print("one CPU only: rank 0 shares it with the workers", file=sys.stderr)
-        return
-    pids = {}
-    while len(pids) < ranks and process.poll() is None:
-        time.sleep(0.05)
-        pids = master.rank_pids(log_dir)
-    try:
-        for rank, pid in pids.items():
-            master.pin(pid, split[0] if rank == 0 else split[1])
-    except OSError:  # a rank is gone: the run ended or failed, which its output says
-        return
-    print("rank 0 on CPU %s, the workers on CPU %s" % (",".join(map(str, sorted(split[0]))),
-                                                       ",".join(map(str, sorted(split[1])))))
+    if split is not None:
+        pids = {}
+        while len(pids) < ranks and process.poll() is None:
+            time.sleep(0.05)
+            pids = master.rank_pids(log_dir)
+        try:
+            for rank, pid in pids.items():
+                master.pin(pid, split[0] if rank == 0 else split[1])
+        except OSError:  # a rank is gone: the run ended or failed, which its output says
+            pids = {}
+        if len(pids) < ranks:
+            print("the ranks were not pinned: the run ended before all of them had started", flush=True)
+            return
+    print(master.placement_text(split), flush=True)
 
 
 if __name__ == "__main__":
