@@ -322,6 +322,8 @@ def make_env(game: Game, render_mode: str | None = None):
         env = gymnasium.make(spec, max_episode_steps=game.max_steps, disable_env_checker=True, **kwargs)
         if type(env.unwrapped).__name__ == "BipedalWalker":
             env = FreshBox2DWorld(env)
+        elif SettledBulletContacts.applies_to(env):
+            env = SettledBulletContacts(env)
         env.reset(seed=0)
     return env
 
@@ -340,6 +342,33 @@ class FreshBox2DWorld(gymnasium.Wrapper):
         walker = self.env.unwrapped
         walker._destroy()
         walker.world = self._new_world()
+        return self.env.reset(**kwargs)
+
+
+class SettledBulletContacts(gymnasium.Wrapper):
+    """pybullet's walkers restore a saved state on reset, but the contacts their last episode ended with
+    stay in the physics' cache and change the next episode from its second step on (by 1e-8 at first,
+    then chaotically): the same candidate scored -7.26 in a fresh env and -6.92 after another's episode
+    (bullet_hopper, tests/test_learning.py). Which episode ran before on a worker depends on the layout
+    and the batching, so the history did too. Each reset here first resets and takes one step without
+    torque, which leaves the cache as the start pose makes it, and then resets as asked: an episode
+    depends on its seed only. The step costs about what one step of the episode does."""
+
+    @staticmethod
+    def applies_to(env) -> bool:
+        try:
+            from pybullet_envs_gymnasium.env_bases import MJCFBaseBulletEnv
+        except ImportError:
+            return False
+        return isinstance(env.unwrapped, MJCFBaseBulletEnv)
+
+    def __init__(self, env):
+        super().__init__(env)
+        self._no_torque = np.zeros(env.action_space.shape, dtype=env.action_space.dtype)
+
+    def reset(self, **kwargs):
+        self.env.reset(seed=0)
+        self.env.step(self._no_torque)
         return self.env.reset(**kwargs)
 
 

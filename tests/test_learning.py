@@ -217,6 +217,35 @@ def hopper_history(log_dir, name=HOPPER_RUN):
     return comparable(load(log_dir, name, ".hist.json"))
 
 
+def test_a_pybullet_episode_does_not_depend_on_the_episode_its_env_played_before():
+    """Generation 1 of the hopper's recipe at population 8 (seed 2): candidate 6 scored -7.26 in a fresh env
+    and -6.92 after candidate 3's episode, -6.81 after evaluation episode 0, before model.make_env settled
+    pybullet's contacts on every reset (SettledBulletContacts). Now it scores the same after any of them."""
+    settings = train.parse_settings(HOPPER_QUICK + ["-s", "2", "-n", "2", "-t", "4"])
+    game = train.game_of(settings)
+    evolution = train.new_evolution(settings, game)
+
+    def played(job, env):
+        return train.run_job(1, settings, game, evolution, policy, env, job, 0.0)
+
+    policy, env = model.make_model(game), model.make_env(game)
+    assert isinstance(env, model.SettledBulletContacts)
+    digest = evolution.state_digest()
+    first = train.summarise(settings, [played(train.mpi_protocol.Job(0, index, 1, 1, False, -1, digest), env)
+                                       for index in range(settings.popsize)])
+    evolution.conclude(first.fitness, None, first.episode_cap, False, first.observation_stats)
+    digest = evolution.state_digest()
+
+    def job(index, evaluation=False):
+        return train.mpi_protocol.Job(1, index, 1, 1, evaluation, -1 if evaluation else evolution.episode_cap, digest)
+
+    fresh = played(job(6), model.make_env(game)).episode_rewards
+    for before in [job(index) for index in range(settings.popsize)] + [job(0, True), job(1, True)]:
+        env = model.make_env(game)
+        played(before, env)
+        assert played(job(6), env).episode_rewards == fresh, before
+
+
 def test_normalised_history_does_not_depend_on_the_layout(tmp_path):
     layouts = [(["-n", "1", "-t", "8"], ()), (["-n", "2", "-t", "4"], ()), (["-n", "4", "-t", "2"], (MPIEXEC, "-n", "3"))]
     histories, normalizations = [], []

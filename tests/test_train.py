@@ -47,15 +47,19 @@ def test_history_does_not_depend_on_the_layout(tmp_path):
     assert len(histories[0]) == 3
 
 
-def test_candidates_batched_in_messages_give_the_history_of_one_a_message(tmp_path, monkeypatch):
-    # CartPole's untrained episodes last a few milliseconds, so 2 workers get several candidates a message;
+@pytest.mark.parametrize("arguments, name", [
+    (["CartPole-v1", "-o", "pepg", "-n", "2", "-t", "8", "--generations", "4", "--obs_norm", "-e", "2", "--eval_steps",
+      "2", "--eval_episodes", "5"], "CartPole-v1.pepg.2.16"),
+    # The hopper's recipe: a batch changes which episode a worker's env played before a candidate's, which
+    # changed pybullet episodes until model.make_env settled the physics' contacts on every reset.
+    (["bullet_hopper", "-n", "2", "-t", "4", "--generations", "4", "-s", "2", "--eval_steps", "2", "--eval_episodes",
+      "2"], "bullet_hopper-h0.pepg.1.8.seed2")])
+def test_candidates_batched_in_messages_give_the_history_of_one_a_message(tmp_path, monkeypatch, arguments, name):
+    # Untrained episodes of these games last a few milliseconds, so 2 workers get several candidates a message;
     # observation statistics travel per candidate inside the batch and are summed in candidate order.
-    arguments = ["CartPole-v1", "-o", "pepg", "-n", "2", "-t", "8", "--generations", "4", "--obs_norm",
-                 "-e", "2", "--eval_steps", "2", "--eval_episodes", "5"]
     run_train(arguments, tmp_path / "batched")
     monkeypatch.setenv("TRAIN_TEST_BATCH_LIMIT", "1")
     run_train(arguments, tmp_path / "single")
-    name = "CartPole-v1.pepg.2.16"
     for suffix in (".hist.json", ".log.json"):
         assert comparable(load(tmp_path / "batched", name, suffix)) == comparable(load(tmp_path / "single", name, suffix))
     batched, single = load(tmp_path / "batched", name, ".json"), load(tmp_path / "single", name, ".json")
