@@ -201,6 +201,17 @@ TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
             "update_rule": "clipup", "learning_rate": 0.0075, "sigma_init": 0.04, "sigma_decay": 1.0,
             "weight_decay": 0.0}),
     }),
+    # The ant without estool's time input: standing still (the alive bonus) is its local optimum, so the bonus
+    # becomes a penalty for a fall, training episodes stop at 300 steps and the progress term counts 3 times,
+    # back to 1 over generations 25-62; measured at population 128 (`-n 2 -t 64`).
+    "AntBulletEnv-v0": types.MappingProxyType({
+        "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, "fall_penalty": 200.0,
+        "train_max_steps": 300, "progress_weight": 3.0, "progress_weight_final": 1.0, "progress_anneal_start": 25,
+        "progress_anneal_end": 62,
+        "optimizer_settings": types.MappingProxyType({
+            "update_rule": "clipup", "learning_rate": 0.03, "sigma_init": 0.04, "sigma_decay": 1.0,
+            "weight_decay": 0.0}),
+    }),
     # BipedalWalker pays -100 for a fall: in training that cost is cancelled (a negative fall penalty), so
     # trying a stride is not worse than standing still; the evaluations keep it.
     "biped": types.MappingProxyType({
