@@ -307,7 +307,8 @@ def make_model(game: Game) -> Model:
 
 
 def make_env(game: Game, render_mode: str | None = None):
-    """The game's env with only a TimeLimit wrapper, reset once so every later episode starts alike.
+    """The game's env with only a TimeLimit wrapper (and, for the Box2D walker and pybullet's walkers, the
+    wrapper that makes each episode depend on its seed only), reset once so every later episode starts alike.
 
     pybullet envs load their scene on the first reset and restore it on later ones, and the two
     give slightly different episodes; the warm-up reset here makes every episode a 'later' one.

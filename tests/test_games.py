@@ -78,7 +78,7 @@ def test_make_env_adds_no_checker_or_order_wrappers():
     while isinstance(layer, gymnasium.Wrapper):
         chain.append(type(layer).__name__)
         layer = layer.env
-    assert chain == ["TimeLimit"]
+    assert chain == ["SettledBulletContacts", "TimeLimit"]  # the first makes an episode depend on its seed only
     assert env.spec.max_episode_steps == 1000
 
 
