@@ -183,6 +183,12 @@ def pin(pid, cpus):
         raise SystemExit("could not pin process %d to CPUs %s" % (pid, sorted(cpus)))
 
 
+def pin_ranks(pids, split):
+    """Rank 0 of `pids` ({rank: pid}) onto split[0], every other rank onto split[1] (master_core_split's)."""
+    for rank, pid in pids.items():
+        pin(pid, split[0] if rank == 0 else split[1])
+
+
 def follow(process, log_dir, ranks, generations, workers_at=(), core_split=None):
     """Read `process`'s stdout to its end; when the progress line of one of `generations` arrives, sample
     rank 0's CPU s and the time, and at those of `workers_at` the CPU s of the `ranks` - 1 workers in all.
@@ -198,8 +204,7 @@ def follow(process, log_dir, ranks, generations, workers_at=(), core_split=None)
             pids = rank_pids(log_dir)
         if not pinned and len(pids) == ranks:
             try:
-                for rank, pid in pids.items():
-                    pin(pid, core_split[0] if rank == 0 else core_split[1])
+                pin_ranks(pids, core_split)
             except OSError:  # a rank has gone: the run failed, which finish_train reports
                 break
             pinned = True

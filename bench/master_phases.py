@@ -99,7 +99,7 @@ def main():
         stderr = tempfile.TemporaryFile("w+")
         process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
         if args.own_core:
-            pin_ranks(log_dir, args.workers + 1, process)
+            pin_when_started(log_dir, args.workers + 1, process)
         process.wait()
         stderr.seek(0)
         output = stderr.read()
@@ -108,7 +108,7 @@ def main():
     return process.returncode
 
 
-def pin_ranks(log_dir, ranks, process):
+def pin_when_started(log_dir, ranks, process):
     """bench/master.py's core split for the ranks of the run writing to `log_dir`, as soon as all have started."""
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import master
@@ -120,8 +120,7 @@ def pin_ranks(log_dir, ranks, process):
             time.sleep(0.05)
             pids = master.rank_pids(log_dir)
         try:
-            for rank, pid in pids.items():
-                master.pin(pid, split[0] if rank == 0 else split[1])
+            master.pin_ranks(pids, split)
         except OSError:  # a rank is gone: the run ended or failed, which its output says
             pids = {}
         if len(pids) < ranks:
