@@ -25,6 +25,8 @@ from dataclasses import dataclass, replace
 ACTIVATIONS = ("tanh", "relu", "sigmoid", "passthru", "softmax")
 # How the network's output becomes env.step's action (see Game.action_mode).
 ACTION_MODES = ("raw", "scale", "argmax")
+# The time input of estool's networks that have one: t/TIME_FACTOR, t the step in the episode.
+TIME_FACTOR = 1000
 # Hidden layers of a network made for a gymnasium id given directly (estool's size for small tasks).
 DEFAULT_HIDDEN_LAYERS = (32, 16)
 
@@ -191,6 +193,18 @@ def _estool_games() -> tuple[Game, ...]:
     )
 
 
+# The ant: standing still (the alive bonus) is its local optimum, so the bonus becomes a penalty for a fall,
+# training episodes stop at 300 steps and the progress term counts 3 times, back to 1 over generations 25-62;
+# measured at population 128 (`-n 2 -t 64`).
+_ANT_RECIPE = types.MappingProxyType({
+    "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, "fall_penalty": 200.0,
+    "train_max_steps": 300, "progress_weight": 3.0, "progress_weight_final": 1.0, "progress_anneal_start": 25,
+    "progress_anneal_end": 62,
+    "optimizer_settings": types.MappingProxyType({
+        "update_rule": "clipup", "learning_rate": 0.03, "sigma_init": 0.04, "sigma_decay": 1.0,
+        "weight_decay": 0.0}),
+})
+
 # Training defaults that measured best for a game (bench/learning.py; the README's results table).
 # train.py takes each value unless the command line gives that flag; the optimizer_settings apply
 # only when the run's optimizer is the recipe's.
@@ -201,17 +215,11 @@ TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
             "update_rule": "clipup", "learning_rate": 0.0075, "sigma_init": 0.04, "sigma_decay": 1.0,
             "weight_decay": 0.0}),
     }),
-    # The ant without estool's time input: standing still (the alive bonus) is its local optimum, so the bonus
-    # becomes a penalty for a fall, training episodes stop at 300 steps and the progress term counts 3 times,
-    # back to 1 over generations 25-62; measured at population 128 (`-n 2 -t 64`).
-    "AntBulletEnv-v0": types.MappingProxyType({
-        "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, "fall_penalty": 200.0,
-        "train_max_steps": 300, "progress_weight": 3.0, "progress_weight_final": 1.0, "progress_anneal_start": 25,
-        "progress_anneal_end": 62,
-        "optimizer_settings": types.MappingProxyType({
-            "update_rule": "clipup", "learning_rate": 0.03, "sigma_init": 0.04, "sigma_decay": 1.0,
-            "weight_decay": 0.0}),
-    }),
+    "AntBulletEnv-v0": _ANT_RECIPE,
+    # The named ant trains the same linear policy without estool's t/1000 input: its training episodes stop at 300
+    # steps, so the time would reach 0.3 in training and 1 in the evaluations. Files name the network they hold,
+    # so model.py replays these and estool's (64, 32) ones alike.
+    "bullet_ant": types.MappingProxyType(dict(_ANT_RECIPE, time_input=False)),
     # BipedalWalker pays -100 for a fall: in training that cost is cancelled (a negative fall penalty), so
     # trying a stride is not worse than standing still; the evaluations keep it.
     "biped": types.MappingProxyType({
@@ -355,16 +363,18 @@ def game_from_env_id(env_id: str) -> Game:
     )
 
 
-def with_network(game: Game, hidden: tuple[int, ...] | None = None, activation: str | None = None) -> Game:
-    """The game played by another network: these hidden sizes (() is linear) and/or activation.
+def with_network(game: Game, hidden: tuple[int, ...] | None = None, activation: str | None = None,
+                 time_factor: int | None = None) -> Game:
+    """The game played by another network: these hidden sizes (() is linear), activation and/or
+    time input (t/time_factor as one more input; 0: none). None keeps the game's.
 
-    A network chosen this way has no evolved output noise: its policy is deterministic.
+    A network given hidden sizes this way has no evolved output noise: its policy is deterministic.
     """
-    if hidden is None and activation is None:
-        return game
     changes = {"activation": activation or game.activation}
     if hidden is not None:
         changes.update(layers=tuple(hidden), output_noise=(), noise_bias=0.0)
+    if time_factor is not None:
+        changes.update(time_factor=time_factor)
     changed = replace(game, **changes)
     return game if network_of(changed) == network_of(game) else changed
 
@@ -391,11 +401,11 @@ def game_with_network(game: Game, network) -> Game:
         raise ValueError("its network's \"output_noise\" is not a list of true/false")
     if not (isinstance(noise_bias, (int, float)) and not isinstance(noise_bias, bool) and math.isfinite(noise_bias)):
         raise ValueError("its network's \"noise_bias\" is not a number")
-    if network.get("time_factor", game.time_factor) != game.time_factor:
-        raise ValueError(f"its network reads the time as t/{network.get('time_factor')}, {game.name}'s as "
-                         f"t/{game.time_factor}: was it trained for another game?")
+    time_factor = network.get("time_factor", game.time_factor)
+    if not (isinstance(time_factor, int) and not isinstance(time_factor, bool) and 0 <= time_factor < 1_000_000_000):
+        raise ValueError("its network's \"time_factor\" is not a whole number >= 0 (0: no time input)")
     played = replace(game, layers=tuple(hidden), activation=activation, output_noise=tuple(noise),
-                     noise_bias=float(noise_bias))
+                     noise_bias=float(noise_bias), time_factor=time_factor)
     return game if network_of(played) == network_of(game) else played
 
 

@@ -88,6 +88,9 @@ class UsageError(Exception):
 class Settings:
     """Everything a run is configured by. Defaults follow estool where it had the flag."""
     game: str = dataclasses.field(metadata={"help": "a game from config.py or any gymnasium id"})
+    recipe: bool = dataclasses.field(default=True, metadata={
+        "help": "fill what the command line does not give from the game's measured training recipe (the README's "
+                "recipe table); 0: the defaults below, estool's network included"})
     optimizer: str = dataclasses.field(default="cma", metadata={
         "flags": ("-o", "--optimizer"), "choices": es.OPTIMIZER_NAMES, "help": "evolution strategy"})
     num_worker: int = dataclasses.field(default=8, metadata={
@@ -118,6 +121,9 @@ class Settings:
         "help": "hidden layer sizes, e.g. 64,32; 0 is a linear policy; game: the game's own (estool's) network"})
     activation: Optional[str] = dataclasses.field(default=None, metadata={
         "choices": config.ACTIVATIONS, "help": "the network's activation, named as in config.py; the game's if unset"})
+    time_input: Optional[bool] = dataclasses.field(default=None, metadata={
+        "kind": "switch", "help": "feed the policy the episode's time t/1000 as one more input, as estool's networks "
+                                  "of the walkers do (0: without it); the game's if unset"})
     obs_norm: bool = dataclasses.field(default=False, metadata={
         "help": "feed the policy observations normalised by the running mean and std of all training episodes"})
     remove_alive_bonus: float = dataclasses.field(default=0.0, metadata={
@@ -204,9 +210,11 @@ SETTING_DEFAULTS = {field.name: field.default for field in dataclasses.fields(Se
 
 
 def network_tag(settings):
-    """'' for the game's own network, else '-h64-32', '-h0' (linear), '-h0-relu': keeps runs of other networks apart."""
+    """'' for the game's own network, else '-h64-32', '-h0' (linear), '-h0-relu', '-h0-notime' (no time input):
+    keeps runs of other networks apart."""
     tag = "" if settings.hidden is None else "-h" + settings.hidden.replace(",", "-")
-    return tag + ("" if settings.activation is None else "-" + settings.activation)
+    tag += "" if settings.activation is None else "-" + settings.activation
+    return tag + {None: "", True: "-time", False: "-notime"}[settings.time_input]
 
 
 def hidden_layers(text):
@@ -262,7 +270,8 @@ def game_of(settings):
     """The game a run trains: the named game, played by the network its settings choose."""
     game = config.get_game(settings.game)
     hidden = None if settings.hidden is None else layer_sizes(settings.hidden)
-    return config.with_network(game, hidden, settings.activation)
+    time_factor = None if settings.time_input is None else (config.TIME_FACTOR if settings.time_input else 0)
+    return config.with_network(game, hidden, settings.activation, time_factor)
 
 
 # What a resume takes from its own command line; everything else comes from the checkpoint.
@@ -313,7 +322,7 @@ def parse_settings(argv):
 def with_recipe(settings, names_given):
     """`settings` with the game's measured training recipe (config.TRAINING_RECIPES) wherever the
     command line gave no value; the recipe's optimizer settings only when its optimizer is the run's."""
-    recipe = config.TRAINING_RECIPES.get(settings.game)
+    recipe = config.TRAINING_RECIPES.get(settings.game) if settings.recipe else None
     if recipe is None:
         return settings
     chosen = {name: value for name, value in recipe.items() if name != "optimizer_settings"}

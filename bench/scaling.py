@@ -29,7 +29,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def train(game, num_worker, num_worker_trial, generations, log_dir, extra=()):
-    command = [sys.executable, os.path.join(ROOT, "train.py"), game, "-o", "cma", "-n", str(num_worker),
+    command = [sys.executable, os.path.join(ROOT, "train.py"), game, "--recipe", "0", "-o", "cma", "-n", str(num_worker),
                "-t", str(num_worker_trial), "--generations", str(generations), "--eval_steps", "1000000",
                "--log_dir", log_dir, "--fresh"] + list(extra)
     subprocess.run(command, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)

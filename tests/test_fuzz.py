@@ -353,6 +353,8 @@ def parameter_files(rng):
                     dict(valid_network, activation=None), dict(valid_network, output_noise="no"),
                     dict(valid_network, output_noise=[1, 0]), dict(valid_network, noise_bias="x"),
                     dict(valid_network, noise_bias=1e400), dict(valid_network, time_factor=1000),
+                    dict(valid_network, time_factor=-1), dict(valid_network, time_factor=True),
+                    dict(valid_network, time_factor="1000"), dict(valid_network, time_factor=1e3),
                     dict(valid_network, hidden=[4, 4])):
         add("network", {"params": params(), "network": network})
     mean, std = [0.0] * game.input_size, [1.0] * game.input_size

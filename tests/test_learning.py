@@ -2,6 +2,7 @@
 the command line, --steps budgets and the per-game recipes; end to end over real MPI ranks where
 it matters (layouts, resume, replay)."""
 
+import dataclasses
 import json
 import os
 import pickle
@@ -111,7 +112,8 @@ def test_the_progress_weight_moves_linearly_between_the_anneal_generations():
                                      "--progress_anneal_start", "10", "--progress_anneal_end", "20"])
     weights = [train.training_progress_weight(settings, generation) for generation in (0, 10, 15, 20, 99)]
     assert weights == [3.0, 3.0, 2.0, 1.0, 1.0]
-    assert train.training_progress_weight(train.parse_settings(["bullet_ant", "--progress_weight", "3"]), 99) == 3.0
+    constant = train.parse_settings(["bullet_ant", "--recipe", "0", "--progress_weight", "3"])
+    assert train.training_progress_weight(constant, 99) == 3.0
 
 
 def test_clipup_never_exceeds_its_max_speed_and_follows_the_gradient():
@@ -169,6 +171,15 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     # Games without a recipe keep the global defaults, estool's network included.
     plain = train.parse_settings(["cartpole_swingup"])
     assert not plain.obs_norm and plain.hidden is None and plain.run_name == "cartpole_swingup.cma.1.32"
+    # --recipe 0: a game with a recipe gets those defaults too.
+    without = train.parse_settings([HOPPER, "--recipe", "0"])
+    assert dataclasses.replace(without, recipe=True) == train.Settings(game=HOPPER)
+    assert without.run_name == "bullet_hopper.cma.1.32" and train.game_of(without) is config.get_game(HOPPER)
+    # The named ant trains the ant's recipe without estool's time input; AntBulletEnv-v0 never had one.
+    ant, ant_by_id = train.parse_settings(["bullet_ant", "-n", "2", "-t", "64"]), train.parse_settings(
+        ["AntBulletEnv-v0", "-n", "2", "-t", "64"])
+    assert ant.run_name == "bullet_ant-h0-notime.pepg.1.128" and train.game_of(ant).time_factor == 0
+    assert dataclasses.replace(ant, game="AntBulletEnv-v0", time_input=None) == ant_by_id
 
 
 def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay():
@@ -314,6 +325,23 @@ def test_files_carry_the_network_and_normalisation_and_model_py_replays_them(tmp
         refused = replay(HOPPER, tmp_path / "broken.json")
         assert refused.returncode == 2 and "Traceback" not in refused.stderr, refused.stderr
         assert len(refused.stderr.strip().splitlines()) == 1
+
+
+def test_time_input_flag_names_the_network_in_files_and_model_py_rebuilds_it(tmp_path):
+    arguments = ["cartpole_swingup", "-n", "1", "-t", "4", "--generations", "2", "--time_input", "1",
+                 "--eval_steps", "1", "--eval_episodes", "2"]
+    run_train(arguments, tmp_path)
+    name = "cartpole_swingup-time.cma.1.4"
+    best = load(tmp_path, name, ".best.json")
+    assert best["network"]["time_factor"] == config.TIME_FACTOR
+    assert len(best["params"]) == (6 * 10 + 10) + (10 * 1 + 1)  # 5 observations and t/1000 -> 10 -> 1
+    replayed = replay("cartpole_swingup", tmp_path / (name + ".best.json"), "--episodes", "1")
+    assert replayed.returncode == 0 and "episode 0: reward" in replayed.stdout, replayed.stderr
+    # The same parameters read as a network without the time input are refused in one line.
+    (tmp_path / "no_time.json").write_text(json.dumps(dict(best, network=dict(best["network"], time_factor=0))))
+    refused = replay("cartpole_swingup", tmp_path / "no_time.json")
+    assert refused.returncode == 2 and "parameters but" in refused.stderr, refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1
 
 
 def test_hidden_flag_names_the_network_in_files_and_model_py_rebuilds_it(tmp_path):
