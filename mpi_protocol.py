@@ -10,7 +10,8 @@ candidates' digest disagrees with the master's gets the master's state (Resync) 
 
 MPI's blocking waits spin at 100% CPU; with more ranks than cores that steals time from the
 ranks doing rollouts, so every wait here polls, sleeping between looks (PollPace: 0.1 ms at first,
-backing off by a quarter a look to 4 ms).
+backing off by a quarter a look to 4 ms; when only the last of the messages awaited holds anything
+up, as when the master has given out every job of a generation, to a share of the wait so far).
 """
 
 import pickle
@@ -28,25 +29,50 @@ ABORT_DRAIN_S = 0.5
 POLL_SLEEP_MIN_S = 0.0001
 POLL_SLEEP_MAX_S = 0.004  # bounds the latency a message can wait unseen
 POLL_SLEEP_GROWTH = 1.25
+# MPICH moves about one arrived message into view per look, so right after a look that found one, an empty look does
+# not mean the inbox is empty: a wait looks again this many times before it sleeps (a look costs about a microsecond).
+LOOKS_AFTER_FOUND = 16
 
 
 class PollPace:
     """How long a rank sleeps between empty looks. Each empty look sleeps a quarter longer than the last,
     up to POLL_SLEEP_MAX_S, so a message that comes waits unseen at most about a fifth of the time waited
     (doubling would allow half), and a long wait looks only 250 times a second. A look that finds
-    something halves the sleep. One pace kept across the waits of a stream of messages (the master
+    something halves the sleep, and the LOOKS_AFTER_FOUND empty looks after it do not sleep. One pace kept across the waits of a stream of messages (the master
     gathering results) follows how often they come, rather than starting over at 0.1 ms after each:
     a sleep costs about 20 microseconds of CPU here, a look that finds nothing under one."""
 
     def __init__(self):
         self.sleep_s = POLL_SLEEP_MIN_S
+        self.looks_before_sleep = 0
+        self.unhurried_since = None  # see unhurried()
+        self.unhurried_share = self.unhurried_max_s = 0.0
 
     def found(self):
-        self.sleep_s = max(POLL_SLEEP_MIN_S, self.sleep_s / 2)
+        self.looks_before_sleep = LOOKS_AFTER_FOUND
+        if self.unhurried_since is None:
+            self.sleep_s = max(POLL_SLEEP_MIN_S, self.sleep_s / 2)
 
     def sleep(self):
         time.sleep(self.sleep_s)
-        self.sleep_s = min(POLL_SLEEP_MAX_S, self.sleep_s * POLL_SLEEP_GROWTH)
+        self.sleep_s = min(self.ceiling_s(), self.sleep_s * POLL_SLEEP_GROWTH)
+
+    def ceiling_s(self):
+        if self.unhurried_since is None:
+            return POLL_SLEEP_MAX_S
+        waited_s = time.monotonic() - self.unhurried_since
+        return max(POLL_SLEEP_MAX_S, min(self.unhurried_max_s, self.unhurried_share * waited_s))
+
+    def unhurried(self, since, share, max_s):
+        """Until hurried(): only the last of the messages awaited holds anything up, so the sleeps may grow to
+        `share` of the time since `since` (up to `max_s`, and at least POLL_SLEEP_MAX_S), and keep their length
+        when a message comes: the last message waits unseen at most about that share of the whole wait."""
+        self.unhurried_since, self.unhurried_share, self.unhurried_max_s = since, share, max_s
+
+    def hurried(self):
+        """Back to the usual pace: each message may hold something up."""
+        self.unhurried_since = None
+        self.sleep_s = min(self.sleep_s, POLL_SLEEP_MAX_S)
 
 
 def wait_for(look, between_looks=None, pace=None):
@@ -61,6 +87,9 @@ def wait_for(look, between_looks=None, pace=None):
         if found is not None:
             pace.found()
             return found
+        if pace.looks_before_sleep > 0:
+            pace.looks_before_sleep -= 1
+            continue
         if between_looks is not None:
             between_looks()
         pace.sleep()
@@ -170,6 +199,7 @@ class Channel:
         self.size = comm.Get_size()
         self._status = MPI.Status()
         self._unfinished_sends = []
+        self._test_all = MPI.Request.Testall
         self._unfinished_after_look = 16
         self.bytes_received = 0
         self.last_sent_at = self.last_received_at = time.monotonic()
@@ -205,6 +235,12 @@ class Channel:
     def receive(self, source=None):
         """Wait for the next message (from `source`, or anyone)."""
         return wait_for(lambda: self.poll(source))
+
+    def sending(self):
+        """True while a message sent has not left this rank (a rank that waits unhurried would hold it up)."""
+        if self._unfinished_sends and self._test_all(self._unfinished_sends):
+            self._unfinished_sends = []
+        return bool(self._unfinished_sends)
 
     def flush(self):
         """Wait until every message sent has left this rank."""

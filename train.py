@@ -73,6 +73,11 @@ MESSAGE_COST_S = 100e-6
 MASTER_LOAD_TARGET = 0.01
 STOP_GRACE_S = 10.0  # how long workers told to stop may take to finish the episode they are in
 SYNC_INTERVAL_S = 1.0  # how often the journal and checkpoint are synced to disk (a kill needs no sync; a power cut)
+# Once every job of a generation is given, a result only ends the generation if it is the last, and nothing waits on
+# the others: the master then sleeps up to this share of the generation so far (at most GATHER_SLEEP_MAX_S) between
+# looks, so the last result waits unseen at most that share (bench/master.py: fewer wake-ups of rank 0).
+GATHER_LATENCY_SHARE = 0.02
+GATHER_SLEEP_MAX_S = 0.02
 SILENCE_CHECK_S = 0.25  # how often the master compares every worker's clocks with the timeouts
 MASTER_ABSENCE_S = 2.0  # a gap this long between the master's looks at its inbox: it was not running
 FAILURE_GRACE_S = 10.0  # how long a failed worker waits for the master to end the job before it does
@@ -785,6 +790,7 @@ class JobDispatcher:
         self.batch_limit = int(os.environ.get(BATCH_LIMIT_VARIABLE) or 2**62)  # the tests' one-candidate runs
         self.poll_pace = mpi_protocol.PollPace()  # one for every wait for results, so it follows their rate
         self.generation_state = None
+        self.started_at = time.monotonic()  # when the latest start() began handing out jobs
         self.resyncs = 0
         self.handout = 0  # which start() a job came from: answers to an abandoned handout are dropped
         self.held = {rank: collections.deque() for rank in self.worker_ranks}  # (handout, job) given, not yet answered
@@ -798,6 +804,8 @@ class JobDispatcher:
         """Hand out `jobs`; `generation_state` (pickled Evolution, before its ask) answers resync requests."""
         self.generation_state = generation_state
         self.handout += 1
+        self.started_at = time.monotonic()
+        self.poll_pace.hurried()
         self.waiting = collections.deque(jobs)
         self.ungiven = self.expected = sum(job.count for job in jobs)
         self.results = []
@@ -838,6 +846,8 @@ class JobDispatcher:
     def finish(self, interrupted):
         """Every job's Results (a message per batch of candidates), or None if `interrupted()` turned true first."""
         while self.received < self.expected:
+            if not self.waiting and self.poll_pace.unhurried_since is None and not self.channel.sending():
+                self.poll_pace.unhurried(self.started_at, GATHER_LATENCY_SHARE, GATHER_SLEEP_MAX_S)
             arrived = mpi_protocol.wait_for(lambda: INTERRUPTED if interrupted() else self.channel.poll(),
                                             self._check_silence, self.poll_pace)
             if arrived is INTERRUPTED:

@@ -90,6 +90,46 @@ def test_a_message_carries_several_candidates_only_when_episodes_are_short():
     assert dispatcher.batch_size(mpi_protocol.Job(0, 0, 256, 1, False, -1, "digest")) == 1  # nothing measured yet
 
 
+
+def test_once_every_job_is_given_the_master_waits_at_a_share_of_the_generation():
+    import mpi_protocol
+    import train
+
+    pace = mpi_protocol.PollPace()
+    assert pace.ceiling_s() == mpi_protocol.POLL_SLEEP_MAX_S
+    pace.sleep_s = 0.002
+    pace.found()
+    assert pace.sleep_s == 0.001  # a message may hold a worker up: look again sooner
+    started = time.monotonic()
+    pace.unhurried(started - 0.1, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
+    assert pace.ceiling_s() == mpi_protocol.POLL_SLEEP_MAX_S  # 2% of 0.1 s is less than the usual ceiling
+    pace.unhurried(started - 10.0, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
+    assert pace.ceiling_s() == train.GATHER_SLEEP_MAX_S  # 2% of 10 s is more than the most it may sleep
+    pace.unhurried(started - 0.6, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
+    assert 0.012 <= pace.ceiling_s() <= 0.013  # 2% of the 0.6 s the generation has run
+    pace.sleep_s = 0.011
+    pace.sleep()
+    assert pace.sleep_s == pytest.approx(pace.ceiling_s(), abs=1e-3) and pace.sleep_s > mpi_protocol.POLL_SLEEP_MAX_S
+    sleep_s = pace.sleep_s
+    pace.found()
+    assert pace.sleep_s == sleep_s  # only the last result ends the generation: a result changes no pace
+    pace.hurried()
+    assert pace.sleep_s == mpi_protocol.POLL_SLEEP_MAX_S and pace.ceiling_s() == mpi_protocol.POLL_SLEEP_MAX_S
+    pace.found()
+    assert pace.sleep_s == mpi_protocol.POLL_SLEEP_MAX_S / 2
+
+
+def test_after_a_message_a_wait_looks_again_before_it_sleeps(monkeypatch):
+    import mpi_protocol
+
+    pace, slept = mpi_protocol.PollPace(), []
+    monkeypatch.setattr(pace, "sleep", lambda: slept.append(pace.sleep_s))
+    looks = iter([None, "first"] + [None] * mpi_protocol.LOOKS_AFTER_FOUND + ["second"]
+                 + [None] * (mpi_protocol.LOOKS_AFTER_FOUND + 1) + ["third"])
+    assert mpi_protocol.wait_for(lambda: next(looks), pace=pace) == "first" and len(slept) == 1
+    # MPICH shows about one arrived message a look: the next ones come into view within a few looks
+    assert mpi_protocol.wait_for(lambda: next(looks), pace=pace) == "second" and len(slept) == 1
+    assert mpi_protocol.wait_for(lambda: next(looks), pace=pace) == "third" and len(slept) == 2
 def test_the_generation_digest_sees_one_changed_bit_anywhere():
     import numpy as np
     import train
