@@ -46,7 +46,7 @@ class PollPace:
         self.sleep_s = POLL_SLEEP_MIN_S
         self.looks_before_sleep = 0
         self.unhurried_since = None  # see unhurried()
-        self.unhurried_share = self.unhurried_max_s = 0.0
+        self.unhurried_share = self.unhurried_max_s = self.unhurried_expected_s = 0.0
 
     def found(self):
         self.looks_before_sleep = LOOKS_AFTER_FOUND
@@ -54,20 +54,22 @@ class PollPace:
             self.sleep_s = max(POLL_SLEEP_MIN_S, self.sleep_s / 2)
 
     def sleep(self):
-        time.sleep(self.sleep_s)
-        self.sleep_s = min(self.ceiling_s(), self.sleep_s * POLL_SLEEP_GROWTH)
+        ceiling_s = self.ceiling_s()
+        time.sleep(min(self.sleep_s, ceiling_s))
+        self.sleep_s = min(ceiling_s, self.sleep_s * POLL_SLEEP_GROWTH)
 
     def ceiling_s(self):
         if self.unhurried_since is None:
             return POLL_SLEEP_MAX_S
-        waited_s = time.monotonic() - self.unhurried_since
-        return max(POLL_SLEEP_MAX_S, min(self.unhurried_max_s, self.unhurried_share * waited_s))
+        expected_s = max(time.monotonic() - self.unhurried_since, self.unhurried_expected_s)
+        return max(POLL_SLEEP_MIN_S, min(self.unhurried_max_s, self.unhurried_share * expected_s))
 
-    def unhurried(self, since, share, max_s):
+    def unhurried(self, since, share, max_s, expected_s=0.0):
         """Until hurried(): only the last of the messages awaited holds anything up, so the sleeps may grow to
-        `share` of the time since `since` (up to `max_s`, and at least POLL_SLEEP_MAX_S), and keep their length
-        when a message comes: the last message waits unseen at most about that share of the whole wait."""
+        `share` of the wait (the time since `since`, or `expected_s` if longer), up to `max_s`, and keep their
+        length when a message comes: the last message waits unseen at most about that share of the wait."""
         self.unhurried_since, self.unhurried_share, self.unhurried_max_s = since, share, max_s
+        self.unhurried_expected_s = expected_s
 
     def hurried(self):
         """Back to the usual pace: each message may hold something up."""

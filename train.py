@@ -74,8 +74,9 @@ MASTER_LOAD_TARGET = 0.01
 STOP_GRACE_S = 10.0  # how long workers told to stop may take to finish the episode they are in
 SYNC_INTERVAL_S = 1.0  # how often the journal and checkpoint are synced to disk (a kill needs no sync; a power cut)
 # Once every job of a generation is given, a result only ends the generation if it is the last, and nothing waits on
-# the others: the master then sleeps up to this share of the generation so far (at most GATHER_SLEEP_MAX_S) between
-# looks, so the last result waits unseen at most that share (bench/master.py: fewer wake-ups of rank 0).
+# the others: the master then sleeps up to this share of the generation so far, or of the last one if that was longer
+# (at most GATHER_SLEEP_MAX_S), between looks, so the last result waits unseen at most that share (bench/master.py:
+# fewer wake-ups of rank 0).
 GATHER_LATENCY_SHARE = 0.02
 GATHER_SLEEP_MAX_S = 0.02
 SILENCE_CHECK_S = 0.25  # how often the master compares every worker's clocks with the timeouts
@@ -791,6 +792,7 @@ class JobDispatcher:
         self.poll_pace = mpi_protocol.PollPace()  # one for every wait for results, so it follows their rate
         self.generation_state = None
         self.started_at = time.monotonic()  # when the latest start() began handing out jobs
+        self.last_gather_s = 0.0  # how long the last finished generation took from start() to its last result
         self.resyncs = 0
         self.handout = 0  # which start() a job came from: answers to an abandoned handout are dropped
         self.held = {rank: collections.deque() for rank in self.worker_ranks}  # (handout, job) given, not yet answered
@@ -847,7 +849,8 @@ class JobDispatcher:
         """Every job's Results (a message per batch of candidates), or None if `interrupted()` turned true first."""
         while self.received < self.expected:
             if not self.waiting and self.poll_pace.unhurried_since is None and not self.channel.sending():
-                self.poll_pace.unhurried(self.started_at, GATHER_LATENCY_SHARE, GATHER_SLEEP_MAX_S)
+                self.poll_pace.unhurried(self.started_at, GATHER_LATENCY_SHARE, GATHER_SLEEP_MAX_S,
+                                         self.last_gather_s)
             arrived = mpi_protocol.wait_for(lambda: INTERRUPTED if interrupted() else self.channel.poll(),
                                             self._check_silence, self.poll_pace)
             if arrived is INTERRUPTED:
@@ -871,6 +874,7 @@ class JobDispatcher:
                 self.received += len(message.episode_rewards)
                 self.candidate_s[message.evaluation] = message.rollout_s / max(1, len(message.episode_rewards))
             self._give(rank)
+        self.last_gather_s = time.monotonic() - self.started_at
         return self.results
 
     def unreachable(self, rank, now):

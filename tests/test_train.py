@@ -101,8 +101,10 @@ def test_once_every_job_is_given_the_master_waits_at_a_share_of_the_generation()
     pace.found()
     assert pace.sleep_s == 0.001  # a message may hold a worker up: look again sooner
     started = time.monotonic()
-    pace.unhurried(started - 0.1, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
-    assert pace.ceiling_s() == mpi_protocol.POLL_SLEEP_MAX_S  # 2% of 0.1 s is less than the usual ceiling
+    pace.unhurried(started - 0.002, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
+    assert pace.ceiling_s() == mpi_protocol.POLL_SLEEP_MIN_S  # trivial generations: no sleep may hold them up
+    pace.unhurried(started - 0.002, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S, expected_s=0.4)
+    assert 0.008 <= pace.ceiling_s() <= 0.0081  # the last generation took 0.4 s: 2% of that
     pace.unhurried(started - 10.0, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
     assert pace.ceiling_s() == train.GATHER_SLEEP_MAX_S  # 2% of 10 s is more than the most it may sleep
     pace.unhurried(started - 0.6, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
@@ -110,9 +112,13 @@ def test_once_every_job_is_given_the_master_waits_at_a_share_of_the_generation()
     pace.sleep_s = 0.011
     pace.sleep()
     assert pace.sleep_s == pytest.approx(pace.ceiling_s(), abs=1e-3) and pace.sleep_s > mpi_protocol.POLL_SLEEP_MAX_S
-    sleep_s = pace.sleep_s
+    pace.unhurried(time.monotonic(), train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
+    began = time.monotonic()
+    pace.sleep()
+    assert time.monotonic() - began < 0.005  # a sleep never outlasts the ceiling of the moment
+    pace.sleep_s = sleep_before_found = 0.012
     pace.found()
-    assert pace.sleep_s == sleep_s  # only the last result ends the generation: a result changes no pace
+    assert pace.sleep_s == sleep_before_found  # only the last result ends the generation: a result changes no pace
     pace.hurried()
     assert pace.sleep_s == mpi_protocol.POLL_SLEEP_MAX_S and pace.ceiling_s() == mpi_protocol.POLL_SLEEP_MAX_S
     pace.found()
