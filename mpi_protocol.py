@@ -38,9 +38,10 @@ class PollPace:
     """How long a rank sleeps between empty looks. Each empty look sleeps a quarter longer than the last,
     up to POLL_SLEEP_MAX_S, so a message that comes waits unseen at most about a fifth of the time waited
     (doubling would allow half), and a long wait looks only 250 times a second. A look that finds
-    something halves the sleep, and the LOOKS_AFTER_FOUND empty looks after it do not sleep. One pace kept across the waits of a stream of messages (the master
-    gathering results) follows how often they come, rather than starting over at 0.1 ms after each:
-    a sleep costs about 20 microseconds of CPU here, a look that finds nothing under one."""
+    something halves the sleep, and the LOOKS_AFTER_FOUND empty looks after it do not sleep. One pace
+    kept across the waits of a stream of messages (the master gathering results) follows how often
+    they come, rather than starting over at 0.1 ms after each: a sleep costs about 20 microseconds of
+    CPU here, a look that finds nothing under one."""
 
     def __init__(self):
         self.sleep_s = POLL_SLEEP_MIN_S
