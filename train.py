@@ -83,6 +83,7 @@ SILENCE_CHECK_S = 0.25  # how often the master compares every worker's clocks wi
 MASTER_ABSENCE_S = 2.0  # a gap this long between the master's looks at its inbox: it was not running
 FAILURE_GRACE_S = 10.0  # how long a failed worker waits for the master to end the job before it does
 PERTURB_REPLICA_VARIABLE = "TRAIN_TEST_PERTURB_REPLICA_OF_RANK"  # tests: make one worker's replica drift
+RESYNC_DELAY_VARIABLE = "TRAIN_TEST_RESYNC_DELAY_S"  # tests: how long that worker waits before it asks for a resync
 BATCH_LIMIT_VARIABLE = "TRAIN_TEST_BATCH_LIMIT"  # tests: at most this many candidates a message
 
 
@@ -1515,6 +1516,7 @@ def run_worker(channel):
 
 def resynchronise(channel, job, inbox):
     """The master's replica for `job`'s generation, or None if the run stops first."""
+    time.sleep(float(os.environ.get(RESYNC_DELAY_VARIABLE) or 0))  # fault injection for the tests
     channel.send(mpi_protocol.ResyncRequest(job.generation), mpi_protocol.MASTER_RANK)
     while True:
         _, message = channel.receive(mpi_protocol.MASTER_RANK)
@@ -1523,6 +1525,8 @@ def resynchronise(channel, job, inbox):
         if isinstance(message, mpi_protocol.Stop):
             inbox.appendleft(message)
             return None
+        if isinstance(message, mpi_protocol.Heartbeat):  # the master is there, as next_message() takes it
+            continue
         inbox.append(message)  # jobs queued behind the one that waits
     evolution = pickle.loads(message.evolution_pickle)
     if evolution.state_digest() != job.state_digest:

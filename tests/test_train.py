@@ -154,10 +154,12 @@ def test_the_generation_digest_sees_one_changed_bit_anywhere():
     assert train.arrays_digest(candidates, drifted_mean) != digest
 
 
-def test_a_drifting_replica_is_resynchronised_and_changes_nothing(tmp_path, monkeypatch):
+@pytest.mark.parametrize("delay_s", ["0", "1.6"])  # 1.6: the master's heartbeat comes before the Resync
+def test_a_drifting_replica_is_resynchronised_and_changes_nothing(tmp_path, monkeypatch, delay_s):
     arguments = [GAME, "-o", "cma", "-n", "2", "-t", "4", "--generations", "3", "-s", "5"] + QUICK
     run_train(arguments, tmp_path / "plain")
     monkeypatch.setenv("TRAIN_TEST_PERTURB_REPLICA_OF_RANK", "2")
+    monkeypatch.setenv("TRAIN_TEST_RESYNC_DELAY_S", delay_s)
     drifted = run_train(arguments, tmp_path / "drifted")
     assert "resynchronised a worker's optimizer replica 1 time(s)" in drifted.stdout
     name = "%s.cma.1.8.seed5" % GAME
