@@ -247,11 +247,7 @@ class Channel:
 
     def flush(self):
         """Wait until every message sent has left this rank."""
-        def all_sent():
-            self._unfinished_sends = [request for request in self._unfinished_sends if not request.Test()]
-            return True if not self._unfinished_sends else None
-
-        wait_for(all_sent)
+        wait_for(lambda: None if self.sending() else True)
 
     def abort(self, status=1):
         """End every rank of the job now (mpiexec kills the others): for a failure no rank can recover from.

@@ -90,7 +90,6 @@ def test_a_message_carries_several_candidates_only_when_episodes_are_short():
     assert dispatcher.batch_size(mpi_protocol.Job(0, 0, 256, 1, False, -1, "digest")) == 1  # nothing measured yet
 
 
-
 def test_once_every_job_is_given_the_master_waits_at_a_share_of_the_generation():
     import mpi_protocol
     import train
@@ -136,6 +135,8 @@ def test_after_a_message_a_wait_looks_again_before_it_sleeps(monkeypatch):
     # MPICH shows about one arrived message a look: the next ones come into view within a few looks
     assert mpi_protocol.wait_for(lambda: next(looks), pace=pace) == "second" and len(slept) == 1
     assert mpi_protocol.wait_for(lambda: next(looks), pace=pace) == "third" and len(slept) == 2
+
+
 def test_the_generation_digest_sees_one_changed_bit_anywhere():
     import numpy as np
     import train
