@@ -139,6 +139,9 @@ class Settings:
                 "evaluations keep the env's reward"})
     train_max_steps: Optional[int] = dataclasses.field(default=None, metadata={
         "help": "cap training episodes at this many steps (evaluations and replays play the env's whole episode)"})
+    train_max_steps_final: Optional[int] = dataclasses.field(default=None, metadata={
+        "help": "move the cap of --train_max_steps linearly to this between generations --progress_anneal_start "
+                "and --progress_anneal_end (unset: the cap stays constant)"})
     fall_penalty: float = dataclasses.field(default=0.0, metadata={
         "help": "subtract this once from a training episode the env ends (a walker's fall), not from one "
                 "truncated or capped; negative: add it (the biped's recipe, -100, cancels the 100 BipedalWalker "
@@ -150,9 +153,10 @@ class Settings:
         "help": "move --progress_weight linearly to this between generations --progress_anneal_start and "
                 "--progress_anneal_end (unset: the weight stays constant)"})
     progress_anneal_start: int = dataclasses.field(default=0, metadata={
-        "help": "the generation where --progress_weight starts moving to --progress_weight_final"})
+        "help": "the generation where the shaping's schedule starts: --progress_weight moves to "
+                "--progress_weight_final, --train_max_steps to --train_max_steps_final"})
     progress_anneal_end: int = dataclasses.field(default=0, metadata={
-        "help": "the generation from which --progress_weight_final holds"})
+        "help": "the generation from which --progress_weight_final and --train_max_steps_final hold"})
     update_rule: Optional[str] = dataclasses.field(default=None, metadata={
         "choices": tuple(es.UPDATE_RULES), "help": "how pepg and openes move the mean: adam (default), sgd, clipup"})
     learning_rate: Optional[float] = dataclasses.field(default=None, metadata={
@@ -484,8 +488,12 @@ def check_values(settings):
     if settings.remove_alive_bonus > 0 and game.alive_bonus == 0:
         raise UsageError("%s pays no alive bonus (config.py knows one for pybullet's walkers only): drop "
                          "--remove_alive_bonus" % settings.game)
-    if settings.train_max_steps is not None and not 1 <= settings.train_max_steps <= COUNT_LIMITS["steps"]:
-        raise UsageError("--train_max_steps must be at least 1 step, got %d" % settings.train_max_steps)
+    for name in ("train_max_steps", "train_max_steps_final"):
+        cap = getattr(settings, name)
+        if cap is not None and not 1 <= cap <= COUNT_LIMITS["steps"]:
+            raise UsageError("--%s must be at least 1 step, got %d" % (name, cap))
+    if settings.train_max_steps_final is not None and settings.train_max_steps is None:
+        raise UsageError("--train_max_steps_final moves the cap of --train_max_steps: give --train_max_steps too")
     if not (math.isfinite(settings.fall_penalty) and abs(settings.fall_penalty) <= SHAPING_LIMIT):
         raise UsageError("--fall_penalty must be a finite number from -%g to %g, got %s"
                          % (SHAPING_LIMIT, SHAPING_LIMIT, settings.fall_penalty))
@@ -1550,8 +1558,9 @@ def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbea
         shaping = {"reward_offset": game.alive_bonus * settings.remove_alive_bonus,
                    "fall_penalty": settings.fall_penalty,
                    "progress_weight": training_progress_weight(settings, job.generation)}
-        if settings.train_max_steps:
-            max_len = settings.train_max_steps if max_len <= 0 else min(max_len, settings.train_max_steps)
+        cap = training_max_steps(settings, job.generation)
+        if cap:
+            max_len = cap if max_len <= 0 else min(max_len, cap)
     rewards, steps, stats = [], [], []
     for index in range(job.index, job.index + job.count):
         observation_stats = model.ObservationStats(game.input_size) if training and settings.obs_norm else None
@@ -1576,14 +1585,28 @@ def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbea
                                tuple(stats) if training and settings.obs_norm else None)
 
 
+def shaping_schedule_fraction(settings, generation):
+    """How far the shaping's schedule has moved at `generation`: 0 up to --progress_anneal_start, 1 from
+    --progress_anneal_end, linear between; a function of the generation only, so every rank and layout agree."""
+    start, end = settings.progress_anneal_start, settings.progress_anneal_end
+    return 1.0 if generation >= end else 0.0 if generation <= start else (generation - start) / (end - start)
+
+
 def training_progress_weight(settings, generation):
-    """--progress_weight at `generation`: moved linearly to --progress_weight_final between the anneal
-    generations, when that is set; a function of the generation only, so every rank and layout agree."""
+    """--progress_weight at `generation`: moved to --progress_weight_final on the shaping's schedule, when set."""
     if settings.progress_weight_final is None:
         return settings.progress_weight
-    start, end = settings.progress_anneal_start, settings.progress_anneal_end
-    fraction = 1.0 if generation >= end else 0.0 if generation <= start else (generation - start) / (end - start)
+    fraction = shaping_schedule_fraction(settings, generation)
     return settings.progress_weight + fraction * (settings.progress_weight_final - settings.progress_weight)
+
+
+def training_max_steps(settings, generation):
+    """The cap of a training episode at `generation` (None: uncapped): --train_max_steps, moved to
+    --train_max_steps_final on the shaping's schedule, when set."""
+    if settings.train_max_steps_final is None:
+        return settings.train_max_steps
+    fraction = shaping_schedule_fraction(settings, generation)
+    return int(round(settings.train_max_steps + fraction * (settings.train_max_steps_final - settings.train_max_steps)))
 
 
 class RolloutError(RuntimeError):

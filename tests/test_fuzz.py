@@ -546,12 +546,14 @@ TRAIN_NONSENSE = {
     "--job_timeout": ["-1", "nan", "inf", "-1e308", "1e308"],
     "--target": ["nan", "inf", "-inf"],
     "--train_max_steps": ["0", "-1", "1000000000000000000000000", "1.5"],
+    "--train_max_steps_final": ["0", "-1", "1000000000000000000000000", "1.5"],
     "--fall_penalty": ["nan", "inf", "-inf", "1e308"],
     "--progress_weight": ["-1", "nan", "inf", "1e308", "2"],  # 2: the fuzz game is no pybullet walker
     "-s": ["-1", "-1000000000000", "1e308", "abc"],
 }
 # What each flag needs beside it to be checked at all (-o pepg takes --learning_rate and --sigma_decay).
-TRAIN_CONTEXT = {"--learning_rate": ["-o", "pepg"], "--sigma_decay": ["-o", "pepg"]}
+TRAIN_CONTEXT = {"--learning_rate": ["-o", "pepg"], "--sigma_decay": ["-o", "pepg"],
+                 "--train_max_steps_final": ["--train_max_steps", "100"]}
 
 
 # Nonsense that train.py's check_settings let through when this test was written: a step size of 1e308

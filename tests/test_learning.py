@@ -116,6 +116,26 @@ def test_the_progress_weight_moves_linearly_between_the_anneal_generations():
     assert train.training_progress_weight(constant, 99) == 3.0
 
 
+def test_the_training_cap_moves_on_the_shaping_schedule_and_caps_the_episodes():
+    settings = train.parse_settings(HOPPER_QUICK + ["-t", "2", "--train_max_steps", "4", "--train_max_steps_final", "12",
+                                                    "--progress_anneal_start", "10", "--progress_anneal_end", "20"])
+    caps = [train.training_max_steps(settings, generation) for generation in (0, 10, 13, 15, 20, 99)]
+    assert caps == [4, 4, 6, 8, 12, 12]
+    assert train.training_max_steps(train.parse_settings([HOPPER, "--train_max_steps", "7"]), 99) == 7
+    assert train.training_max_steps(train.parse_settings([HOPPER, "--recipe", "0"]), 99) is None
+    game = train.game_of(settings)
+    evolution = train.new_evolution(settings, game)
+    policy, env = model.make_model(game), model.make_env(game)
+    digest = evolution.state_digest()
+    for generation, cap in ((0, 4), (15, 8), (40, 12)):
+        result = train.run_job(1, settings, game, evolution, policy, env,
+                               train.mpi_protocol.Job(generation, 0, 2, 1, False, -1, digest), 0.0)
+        assert result.steps == (cap, cap)  # a random hopper stands longer than 12 steps
+        evaluation = train.run_job(1, settings, game, evolution, policy, env,
+                                   train.mpi_protocol.Job(generation, 0, 1, 1, True, -1, digest), 0.0)
+        assert evaluation.steps[0] > 12  # evaluations play the env's whole episode
+
+
 def test_clipup_never_exceeds_its_max_speed_and_follows_the_gradient():
     rule = es.ClipUp(3, max_speed=0.5)
     gradient = np.array([3.0, 4.0, 0.0])
@@ -214,6 +234,7 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["cartpole_swingup", "--activation", "swish"], "invalid choice"),
     (["cartpole_swingup", "--progress_weight", "3"], "is not one of pybullet's walkers"),
     (["bullet_hopper", "--train_max_steps", "0"], "--train_max_steps must be at least 1"),
+    (["bullet_hopper", "--recipe", "0", "--train_max_steps_final", "500"], "give --train_max_steps too"),
     (["bullet_hopper", "--fall_penalty", "nan"], "--fall_penalty must be a finite number"),
     (["bullet_hopper", "--progress_anneal_start", "9", "--progress_anneal_end", "3"], "0 <= start <= end"),
     (["cartpole_swingup", "--progress_weight_final", "2"], "is not one of pybullet's walkers"),
