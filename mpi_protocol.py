@@ -17,7 +17,7 @@ up, as when the master has given out every job of a generation, to a share of th
 import pickle
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Optional
 
 import numpy as np
@@ -29,9 +29,11 @@ ABORT_DRAIN_S = 0.5
 POLL_SLEEP_MIN_S = 0.0001
 POLL_SLEEP_MAX_S = 0.004  # bounds the latency a message can wait unseen
 POLL_SLEEP_GROWTH = 1.25
-# MPICH moves about one arrived message into view per look, so right after a look that found one, an empty look does
-# not mean the inbox is empty: a wait looks again this many times before it sleeps (a look costs about a microsecond).
-LOOKS_AFTER_FOUND = 16
+# MPICH brings arrived messages into view one every other look: in a burst of results rank 0's looks go found, empty,
+# found, empty (1,730 of 1,752 gaps at 64 workers held one empty look, the longest 4). So an empty look right after one
+# that found does not mean the inbox is empty: a wait looks again this many times before it sleeps. Each empty look
+# costs CPU (an MPI progress pass over every peer), so no more than the longest gap seen.
+LOOKS_AFTER_FOUND = 4
 
 
 class PollPace:
@@ -48,6 +50,7 @@ class PollPace:
         self.looks_before_sleep = 0
         self.unhurried_since = None  # see unhurried()
         self.unhurried_share = self.unhurried_max_s = self.unhurried_expected_s = 0.0
+        self.quiet_s = self.quiet_max_s = 0.0
 
     def found(self):
         self.looks_before_sleep = LOOKS_AFTER_FOUND
@@ -55,6 +58,11 @@ class PollPace:
             self.sleep_s = max(POLL_SLEEP_MIN_S, self.sleep_s / 2)
 
     def sleep(self):
+        quiet_sleep_s = self.quiet_sleep_s()
+        if quiet_sleep_s:
+            time.sleep(quiet_sleep_s)
+            self.sleep_s = max(self.sleep_s, self.ceiling_s())  # then on at the unhurried pace, not from its start
+            return
         ceiling_s = self.ceiling_s()
         time.sleep(min(self.sleep_s, ceiling_s))
         self.sleep_s = min(ceiling_s, self.sleep_s * POLL_SLEEP_GROWTH)
@@ -65,12 +73,24 @@ class PollPace:
         expected_s = max(time.monotonic() - self.unhurried_since, self.unhurried_expected_s)
         return max(POLL_SLEEP_MIN_S, min(self.unhurried_max_s, self.unhurried_share * expected_s))
 
-    def unhurried(self, since, share, max_s, expected_s=0.0):
+    def quiet_sleep_s(self):
+        """While an unhurried wait is in its quiet stretch (see unhurried()), half the time left of it, up to
+        `quiet_max_s`; else 0."""
+        if self.unhurried_since is None or not self.quiet_s:
+            return 0.0
+        left_s = self.unhurried_since + self.quiet_s - time.monotonic()
+        half_s = min(self.quiet_max_s, left_s / 2)
+        return half_s if half_s > self.ceiling_s() else 0.0
+
+    def unhurried(self, since, share, max_s, expected_s=0.0, quiet_s=0.0, quiet_max_s=0.0):
         """Until hurried(): only the last of the messages awaited holds anything up, so the sleeps may grow to
         `share` of the wait (the time since `since`, or `expected_s` if longer), up to `max_s`, and keep their
-        length when a message comes: the last message waits unseen at most about that share of the wait."""
+        length when a message comes: the last message waits unseen at most about that share of the wait.
+        `quiet_s`: the last message is not expected before `since` + `quiet_s`; until then each sleep is half
+        the time left to it (up to `quiet_max_s`), so a long wait wakes a few times rather than once a share."""
         self.unhurried_since, self.unhurried_share, self.unhurried_max_s = since, share, max_s
         self.unhurried_expected_s = expected_s
+        self.quiet_s, self.quiet_max_s = quiet_s, quiet_max_s
 
     def hurried(self):
         """Back to the usual pace: each message may hold something up."""
@@ -141,7 +161,12 @@ class Job:
         """(the first `count` candidates as a Job, the rest as a Job or None)."""
         if count >= self.count:
             return self, None
-        return replace(self, count=count), replace(self, index=self.index + count, count=self.count - count)
+        # Built directly: dataclasses.replace costs several microseconds, and the master splits every job it gives.
+        first = Job(self.generation, self.index, count, self.num_episode, self.evaluation, self.max_len,
+                    self.state_digest)
+        rest = Job(self.generation, self.index + count, self.count - count, self.num_episode, self.evaluation,
+                   self.max_len, self.state_digest)
+        return first, rest
 
 
 @dataclass

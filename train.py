@@ -79,6 +79,12 @@ SYNC_INTERVAL_S = 1.0  # how often the journal and checkpoint are synced to disk
 # fewer wake-ups of rank 0).
 GATHER_LATENCY_SHARE = 0.02
 GATHER_SLEEP_MAX_S = 0.02
+# ...and before that, while the quickest of the last GATHER_QUIET_HISTORY gathers says no last result can come yet, it
+# sleeps half the time left to that moment (at most GATHER_QUIET_SLEEP_MAX_S, well under the heartbeat's second), so
+# the wake-ups of a generation do not grow with its length. A gather that answered a resync request skips this next
+# time: a worker whose replica drifts waits on the master's answer.
+GATHER_QUIET_HISTORY = 3
+GATHER_QUIET_SLEEP_MAX_S = 0.25
 SILENCE_CHECK_S = 0.25  # how often the master compares every worker's clocks with the timeouts
 MASTER_ABSENCE_S = 2.0  # a gap this long between the master's looks at its inbox: it was not running
 FAILURE_GRACE_S = 10.0  # how long a failed worker waits for the master to end the job before it does
@@ -802,6 +808,7 @@ class JobDispatcher:
         self.generation_state = None
         self.started_at = time.monotonic()  # when the latest start() began handing out jobs
         self.last_gather_s = 0.0  # how long the last finished generation took from start() to its last result
+        self.recent_gathers_s = collections.deque(maxlen=GATHER_QUIET_HISTORY)  # the same, of the last few, if quiet
         self.resyncs = 0
         self.handout = 0  # which start() a job came from: answers to an abandoned handout are dropped
         self.held = {rank: collections.deque() for rank in self.worker_ranks}  # (handout, job) given, not yet answered
@@ -856,10 +863,12 @@ class JobDispatcher:
 
     def finish(self, interrupted):
         """Every job's Results (a message per batch of candidates), or None if `interrupted()` turned true first."""
+        resyncs_before = self.resyncs
         while self.received < self.expected:
             if not self.waiting and self.poll_pace.unhurried_since is None and not self.channel.sending():
+                quiet_s = min(self.recent_gathers_s) if len(self.recent_gathers_s) == GATHER_QUIET_HISTORY else 0.0
                 self.poll_pace.unhurried(self.started_at, GATHER_LATENCY_SHARE, GATHER_SLEEP_MAX_S,
-                                         self.last_gather_s)
+                                         self.last_gather_s, quiet_s, GATHER_QUIET_SLEEP_MAX_S)
             arrived = mpi_protocol.wait_for(lambda: INTERRUPTED if interrupted() else self.channel.poll(),
                                             self._check_silence, self.poll_pace)
             if arrived is INTERRUPTED:
@@ -884,6 +893,10 @@ class JobDispatcher:
                 self.candidate_s[message.evaluation] = message.rollout_s / max(1, len(message.episode_rewards))
             self._give(rank)
         self.last_gather_s = time.monotonic() - self.started_at
+        if self.resyncs == resyncs_before:
+            self.recent_gathers_s.append(self.last_gather_s)
+        else:  # a drifting replica waited on the master's answer: no quiet stretch until the gathers are quiet again
+            self.recent_gathers_s.clear()
         return self.results
 
     def unreachable(self, rank, now):

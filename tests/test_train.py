@@ -124,6 +124,35 @@ def test_once_every_job_is_given_the_master_waits_at_a_share_of_the_generation()
     assert pace.sleep_s == mpi_protocol.POLL_SLEEP_MAX_S / 2
 
 
+def test_a_long_gather_sleeps_through_its_quiet_stretch_in_halves(monkeypatch):
+    import mpi_protocol
+    import train
+
+    pace = mpi_protocol.PollPace()
+    clock = [100.0]
+    monkeypatch.setattr(mpi_protocol.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(mpi_protocol.time, "sleep", lambda seconds: clock.__setitem__(0, clock[0] + seconds))
+    pace.unhurried(100.0, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S, 0.8, quiet_s=0.8,
+                   quiet_max_s=train.GATHER_QUIET_SLEEP_MAX_S)
+    wakes = []
+    while clock[0] < 100.8:
+        pace.sleep()
+        wakes.append(round(clock[0] - 100.0, 4))
+    # Half the time left to 0.8 s each (0.4 capped at 0.25), until that is no more than the usual 2% of 0.8 s.
+    assert wakes[:5] == [0.25, 0.5, 0.65, 0.725, 0.7625] and len(wakes) < 20, wakes
+    assert max(later - earlier for earlier, later in zip(wakes, wakes[1:])) <= train.GATHER_QUIET_SLEEP_MAX_S
+    # Without the quiet stretch the same wait wakes once every 2% of 0.8 s
+    pace.unhurried(100.8, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S, 0.8)
+    pace.sleep_s = 0.016
+    steady = 0
+    while clock[0] < 101.6:
+        pace.sleep()
+        steady += 1
+    assert steady >= 49
+    pace.hurried()
+    assert pace.quiet_sleep_s() == 0.0
+
+
 def test_after_a_message_a_wait_looks_again_before_it_sleeps(monkeypatch):
     import mpi_protocol
 
