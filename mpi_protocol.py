@@ -74,8 +74,8 @@ class PollPace:
         return max(POLL_SLEEP_MIN_S, min(self.unhurried_max_s, self.unhurried_share * expected_s))
 
     def quiet_sleep_s(self):
-        """While an unhurried wait is in its quiet stretch (see unhurried()), half the time left of it, up to
-        `quiet_max_s`; else 0."""
+        """While an unhurried wait is in its quiet stretch (see unhurried()), half the time left in it, up to
+        `quiet_max_s`; 0 once that is no longer than the unhurried ceiling, or with no stretch."""
         if self.unhurried_since is None or not self.quiet_s:
             return 0.0
         left_s = self.unhurried_since + self.quiet_s - time.monotonic()

@@ -81,8 +81,8 @@ GATHER_LATENCY_SHARE = 0.02
 GATHER_SLEEP_MAX_S = 0.02
 # ...and before that, while the quickest of the last GATHER_QUIET_HISTORY gathers says no last result can come yet, it
 # sleeps half the time left to that moment (at most GATHER_QUIET_SLEEP_MAX_S, well under the heartbeat's second), so
-# the wake-ups of a generation do not grow with its length. A gather that answered a resync request skips this next
-# time: a worker whose replica drifts waits on the master's answer.
+# the wake-ups of a generation do not grow with its length. A gather that answered a resync request clears that
+# history, so the next GATHER_QUIET_HISTORY gathers have no quiet stretch: a drifting worker waits on the master.
 GATHER_QUIET_HISTORY = 3
 GATHER_QUIET_SLEEP_MAX_S = 0.25
 SILENCE_CHECK_S = 0.25  # how often the master compares every worker's clocks with the timeouts
