@@ -1605,21 +1605,23 @@ def shaping_schedule_fraction(settings, generation):
     return 1.0 if generation >= end else 0.0 if generation <= start else (generation - start) / (end - start)
 
 
+def on_shaping_schedule(settings, generation, value, final_value):
+    """`value` moved linearly to `final_value` on the shaping's schedule (`value` throughout if that is None)."""
+    if final_value is None:
+        return value
+    return value + shaping_schedule_fraction(settings, generation) * (final_value - value)
+
+
 def training_progress_weight(settings, generation):
     """--progress_weight at `generation`: moved to --progress_weight_final on the shaping's schedule, when set."""
-    if settings.progress_weight_final is None:
-        return settings.progress_weight
-    fraction = shaping_schedule_fraction(settings, generation)
-    return settings.progress_weight + fraction * (settings.progress_weight_final - settings.progress_weight)
+    return on_shaping_schedule(settings, generation, settings.progress_weight, settings.progress_weight_final)
 
 
 def training_max_steps(settings, generation):
     """The cap of a training episode at `generation` (None: uncapped): --train_max_steps, moved to
     --train_max_steps_final on the shaping's schedule, when set."""
-    if settings.train_max_steps_final is None:
-        return settings.train_max_steps
-    fraction = shaping_schedule_fraction(settings, generation)
-    return int(round(settings.train_max_steps + fraction * (settings.train_max_steps_final - settings.train_max_steps)))
+    cap = on_shaping_schedule(settings, generation, settings.train_max_steps, settings.train_max_steps_final)
+    return cap if cap is None else int(round(cap))
 
 
 class RolloutError(RuntimeError):
