@@ -254,6 +254,30 @@ def start_mpi():
     return MPI
 
 
+# glibc's mallopt parameters (malloc.h) and the largest mmap threshold it accepts on 64-bit.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+RANK_MMAP_THRESHOLD_BYTES = 32 << 20
+RANK_TRIM_THRESHOLD_BYTES = 64 << 20
+
+
+def keep_freed_memory():
+    """Have this rank's allocator reuse the memory numpy frees instead of handing it back to the system.
+
+    Every generation each rank allocates and frees arrays of the population's size (256 x 641 floats are
+    1.3 MB): its noise, its candidates and the update's temporaries. glibc serves such blocks with mmap and
+    returns them on free, or trims them off the heap's top, so each new array is mapped again and faults in
+    page by page. With blocks up to 32 MB taken from the heap and up to 64 MB of free heap kept (the values
+    glibc's own adaptive rule ends at), the same pages serve every generation: in bench/master.py at 64
+    workers rank 0's CPU a candidate fell by about a sixth and the workers' CPU by as much (README). The
+    values computed are the same to the bit. Not glibc (no mallopt): nothing changes."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, RANK_MMAP_THRESHOLD_BYTES)) and \
+        bool(mallopt(_M_TRIM_THRESHOLD, RANK_TRIM_THRESHOLD_BYTES))
+
+
 def refuse_inside_a_slurm_step(num_ranks):
     """LaunchError in a Slurm job step (srun's tasks): there srun starts the ranks, and an mpiexec
     started from inside the step would wait for ever for CPUs the step itself holds."""

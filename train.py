@@ -1703,6 +1703,7 @@ def saved_and_next(paths, argv, script, saved):
 
 
 def run_rank(argv):
+    mpi_launch.keep_freed_memory()
     MPI = mpi_launch.start_mpi()
     comm = MPI.COMM_WORLD
     channel = mpi_protocol.Channel(comm)

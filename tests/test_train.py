@@ -3,6 +3,7 @@
 import os
 import signal
 import subprocess
+import sys
 import time
 
 import pytest
@@ -164,6 +165,36 @@ def test_after_a_message_a_wait_looks_again_before_it_sleeps(monkeypatch):
     # MPICH shows about one arrived message a look: the next ones come into view within a few looks
     assert mpi_protocol.wait_for(lambda: next(looks), pace=pace) == "second" and len(slept) == 1
     assert mpi_protocol.wait_for(lambda: next(looks), pace=pace) == "third" and len(slept) == 2
+
+
+GENERATIONS_FAULTS = """
+import resource, sys
+import numpy as np
+import es, mpi_launch
+if sys.argv[1] == "keep":
+    assert mpi_launch.keep_freed_memory()
+optimizer = es.PEPG(641, popsize=256, seed=3)
+def generation():
+    optimizer.ask()
+    optimizer.tell(np.arange(256.0))
+for _ in range(3):
+    generation()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(20):
+    generation()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def test_a_rank_keeps_the_memory_a_generation_frees_for_the_next():
+    import ctypes
+    if not hasattr(ctypes.CDLL(None), "mallopt"):
+        pytest.skip("this C library has no mallopt: the allocator is left as it is")
+    # Page faults of 20 generations of the replica's ask and tell at population 256, 641 parameters
+    faults = {how: int(subprocess.run([sys.executable, "-c", GENERATIONS_FAULTS, how], cwd=ROOT, check=True,
+                                      capture_output=True, text=True).stdout)
+              for how in ("keep", "default")}
+    assert faults["keep"] * 4 < faults["default"], faults
 
 
 def test_the_generation_digest_sees_one_changed_bit_anywhere():
