@@ -1502,12 +1502,8 @@ def run_worker(channel):
             channel.send(mpi_protocol.Heartbeat(), mpi_protocol.MASTER_RANK)
 
     def next_message():
-        # Read everything that has arrived, so a Stop behind queued jobs is seen before they run.
-        arrived = channel.poll(mpi_protocol.MASTER_RANK)
-        while arrived is not None:
-            if not isinstance(arrived[1], mpi_protocol.Heartbeat):  # the master is there: that is all it says
-                inbox.append(arrived[1])
-            arrived = channel.poll(mpi_protocol.MASTER_RANK)
+        # Everything that has arrived first, so a Stop behind queued jobs is seen before they run.
+        take_from_master(channel, inbox)
         stops = [message for message in inbox if isinstance(message, mpi_protocol.Stop)]
         return stops[0] if stops else inbox.popleft() if inbox else None
 
@@ -1521,7 +1517,7 @@ def run_worker(channel):
                                message.observation_stats)
             continue
         if evolution.state_digest() != message.state_digest:
-            resynchronised = resynchronise(channel, message, inbox)
+            resynchronised = resynchronise(channel, message, inbox, check_master_heard)
             if resynchronised is None:
                 break  # the master stopped the run meanwhile
             evolution = resynchronised
@@ -1535,20 +1531,31 @@ def run_worker(channel):
     return 0
 
 
-def resynchronise(channel, job, inbox):
-    """The master's replica for `job`'s generation, or None if the run stops first."""
+def take_from_master(channel, inbox):
+    """Append to `inbox`, in order, every message the master sent that has arrived. Its Heartbeats are not
+    kept: that the master is there is all they say, and receiving one has already restarted the silence clock."""
+    arrived = channel.poll(mpi_protocol.MASTER_RANK)
+    while arrived is not None:
+        if not isinstance(arrived[1], mpi_protocol.Heartbeat):
+            inbox.append(arrived[1])
+        arrived = channel.poll(mpi_protocol.MASTER_RANK)
+
+
+def resynchronise(channel, job, inbox, check_master_heard):
+    """The master's replica for `job`'s generation, or None if the run stops first (the Stop stays in `inbox`
+    for the worker's loop). Jobs that arrive meanwhile wait in `inbox` behind it."""
     time.sleep(float(os.environ.get(RESYNC_DELAY_VARIABLE) or 0))  # fault injection for the tests
     channel.send(mpi_protocol.ResyncRequest(job.generation), mpi_protocol.MASTER_RANK)
-    while True:
-        _, message = channel.receive(mpi_protocol.MASTER_RANK)
-        if isinstance(message, mpi_protocol.Resync):
-            break
-        if isinstance(message, mpi_protocol.Stop):
-            inbox.appendleft(message)
-            return None
-        if isinstance(message, mpi_protocol.Heartbeat):  # the master is there, as next_message() takes it
-            continue
-        inbox.append(message)  # jobs queued behind the one that waits
+
+    def answer():
+        take_from_master(channel, inbox)
+        return next((message for message in inbox if isinstance(message, (mpi_protocol.Resync, mpi_protocol.Stop))),
+                    None)
+
+    message = mpi_protocol.wait_for(answer, check_master_heard)
+    if isinstance(message, mpi_protocol.Stop):
+        return None
+    inbox.remove(message)
     evolution = pickle.loads(message.evolution_pickle)
     if evolution.state_digest() != job.state_digest:
         raise RuntimeError("rank %d cannot reproduce the master's candidates of generation %d even from its state"

@@ -16,9 +16,9 @@ QUICK = [GAME, "-n", "2", "-t", "4", "-e", "1", "--eval_episodes", "2", "--sigma
 NAME = "cartpole_swingup.cma.1.8"
 
 
-def popen_train(arguments, log_dir):
+def popen_train(arguments, log_dir, env=None):
     return subprocess.Popen(train_command(arguments, log_dir), cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True, env=env)
 
 
 def wait_for_line(process, start):
@@ -211,6 +211,29 @@ def test_a_stopped_master_is_not_taken_for_a_silent_worker(tmp_path):
     stdout, stderr = process.communicate(timeout=60)
     assert process.returncode == 0, stdout + stderr
     assert "the master was not running for" in stderr and "returned nothing" not in stderr
+
+
+def test_a_worker_waiting_for_its_resync_ends_when_the_master_goes_silent(tmp_path):
+    # The one worker's replica drifts, so its first job finds a digest it cannot match: it waits 3 s, asks for
+    # the master's state and waits for it. The master is stopped before the request comes.
+    drifting = dict(os.environ, TRAIN_TEST_PERTURB_REPLICA_OF_RANK="1", TRAIN_TEST_RESYNC_DELAY_S="3")
+    process = popen_train([GAME, "-n", "1", "-t", "8", "-e", "1", "--silence_timeout", "3", "--generations", "400"],
+                          tmp_path, env=drifting)
+    wait_for_line(process, NAME + ":")
+    master = rank_zero_pid(tmp_path)
+    time.sleep(1.5)
+    os.kill(master, signal.SIGSTOP)
+    try:
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:  # the worker never gave up: end the whole run, which the master would go on with
+            os.killpg(process.pid, signal.SIGKILL)
+        try:
+            os.kill(master, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    assert process.returncode != 0
+    assert "error: rank 1 on host" in stderr and "has heard nothing from the master" in stderr, stderr
 
 
 def can_mount_tmpfs(directory):
