@@ -162,6 +162,7 @@ class Job:
         if count >= self.count:
             return self, None
         # Built directly: dataclasses.replace costs several microseconds, and the master splits every job it gives.
+        # A field added to Job must be added here (tests/test_train.py fails until it is).
         first = Job(self.generation, self.index, count, self.num_episode, self.evaluation, self.max_len,
                     self.state_digest)
         rest = Job(self.generation, self.index + count, self.count - count, self.num_episode, self.evaluation,

@@ -91,6 +91,19 @@ def test_a_message_carries_several_candidates_only_when_episodes_are_short():
     assert dispatcher.batch_size(mpi_protocol.Job(0, 0, 256, 1, False, -1, "digest")) == 1  # nothing measured yet
 
 
+def test_a_split_job_keeps_every_field_but_where_it_starts_and_how_many():
+    import dataclasses
+    import mpi_protocol
+
+    # Every field set to a value of its own, so one that Job.split forgets would come out as its default
+    values = {field.name: "value of %s" % field.name for field in dataclasses.fields(mpi_protocol.Job)}
+    job = mpi_protocol.Job(**dict(values, index=10, count=7))
+    first, rest = job.split(3)
+    assert dataclasses.asdict(first) == dict(values, index=10, count=3)
+    assert dataclasses.asdict(rest) == dict(values, index=13, count=4)
+    assert job.split(7) == (job, None)
+
+
 def test_once_every_job_is_given_the_master_waits_at_a_share_of_the_generation():
     import mpi_protocol
     import train
