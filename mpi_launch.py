@@ -16,6 +16,7 @@ import collections
 import ctypes
 import dataclasses
 import json
+import math
 import os
 import re
 import shlex
@@ -110,7 +111,19 @@ WATCH_VARIABLE = "TRAIN_WATCH_RANKS"
 RANK_TAKES_STOPS_NOTE = "note: rank {rank} takes stop signals\n"
 RANK_TAKES_STOPS_LINE = re.compile(r"note: rank (?P<rank>[0-9]+) takes stop signals")
 # What a rank's watcher prints when the rank is gone without a word; the launcher reads it in mpiexec's output.
-RANK_GONE_LINE = re.compile(r"note: rank (?P<rank>[0-9]+) \(pid (?P<pid>[0-9]+)\) on host (?P<host>\S+) ended without a word")
+RANK_GONE_LINE = re.compile(r"note: rank (?P<rank>[0-9]+) \(pid (?P<pid>[0-9]+)\) on host (?P<host>\S+) ended without a "
+                            r"word.*?(?: at (?P<at>[0-9]+\.[0-9]+))?$")
+
+
+def rank_gone(line):
+    """(rank, host, pid, when its watcher saw it go or None) if `line` is a watcher's note, else None."""
+    gone = RANK_GONE_LINE.search(line)
+    if gone is None:
+        return None
+    return (int(gone.group("rank")), gone.group("host"), int(gone.group("pid")),
+            None if gone.group("at") is None else float(gone.group("at")))
+
+
 # "PID:FD": the write end of the pipe to the watcher of process PID. The process keeps it in its environment,
 # not in this module: train.py may run as __main__ and be imported as train, and one watcher serves both.
 WATCHER_PIPE_VARIABLE = "TRAIN_RANK_WATCHER_PIPE"
@@ -121,14 +134,16 @@ def watch_this_rank(rank):
     is gone without saying goodbye (killed by a signal, the OOM killer, a crash in C code), prints one
     line naming the rank, its pid and host. Its output goes where the rank's does, through mpiexec to
     the launcher, which shows none of them. When mpiexec cleans up after a death it kills the other ranks,
-    whose watchers then speak too, later: the first note names the rank that died. Started before MPI
+    whose watchers then speak too, later: each note says when its watcher saw its rank go (the clock's
+    seconds), and the earliest names the rank that died, whatever order mpiexec forwards them in. Started before MPI
     starts (a fork after MPI_Init is not safe); a normal exit says goodbye (atexit), see ending_on_purpose."""
     if _watcher_pipe() is not None:
         return
     read_end, write_end = os.pipe()
     line = "note: rank %d (pid %d) on host %s ended without a word: killed (kill -9, the OOM killer) or crashed " \
            "inside C code" % (rank, os.getpid(), os.uname().nodename)
-    script = "trap '' INT TERM HUP USR1 USR2 PIPE; read -r word; [ \"$word\" = bye ] || echo %s >&2" % shlex.quote(line)
+    script = ("trap '' INT TERM HUP USR1 USR2 PIPE; read -r word; [ \"$word\" = bye ] || "
+              "echo %s \"at $(date +%%s.%%N 2>/dev/null)\" >&2" % shlex.quote(line))
     try:
         # A session of its own: mpiexec's cleanup kills the ranks' process groups, and would take the
         # watcher of the rank that died first with it before it could speak.
@@ -383,7 +398,7 @@ class LaunchOutcome:
     output said about how it ended (read as it was forwarded)."""
     status: int = 0
     interrupted: bool = False
-    gone: list = dataclasses.field(default_factory=list)  # (rank, host, pid) a watcher reported, first first
+    gone: list = dataclasses.field(default_factory=list)  # (rank, host, pid, seen at or None) watchers reported
     errors: list = dataclasses.field(default_factory=list)  # the ranks' own `error: ` lines
     hydra_exit: str = ""  # Hydra's "EXIT STRING" or "EXIT CODE" of its BAD TERMINATION block
     error_first: bool = False  # a rank's `error: ` line came before any watcher's: the job ended on purpose
@@ -391,11 +406,12 @@ class LaunchOutcome:
     stop_said: bool = False  # a rank printed a `stopped: ` line (the master, or rank 0 while starting)
 
     def died(self):
-        """`rank R on host H died (killed, signal 9)...` for the rank a watcher saw go first, unless a rank
+        """`rank R on host H died (killed, signal 9)...` for the rank a watcher saw go first (by the watchers'
+        clocks; in the order the notes came where a clock gave no time), unless a rank
         said why the job ends before any watcher spoke (then those are the ranks mpiexec ended); else None."""
         if not self.gone or self.error_first:
             return None
-        rank, host, pid = self.gone[0]
+        rank, host, pid, _ = min(self.gone, key=lambda note: math.inf if note[3] is None else note[3])
         how = (" (%s)" % self.hydra_exit) if self.hydra_exit else ""
         return "rank %d on host %s died%s; pid %d there" % (rank, host, how, pid)
 
@@ -559,9 +575,9 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
             return True
         if line.startswith("stopped: "):
             outcome.stop_said = True
-        gone = RANK_GONE_LINE.search(line)
+        gone = rank_gone(line)
         if gone:
-            outcome.gone.append((int(gone.group("rank")), gone.group("host"), int(gone.group("pid"))))
+            outcome.gone.append(gone)
             return True
         if line.startswith("error: "):
             outcome.errors.append(line)

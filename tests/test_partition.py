@@ -11,6 +11,7 @@ import platform
 import re
 import signal
 import subprocess
+import sys
 import threading
 import time
 
@@ -167,8 +168,9 @@ def test_a_killed_worker_is_named_with_what_is_saved_and_what_continues(tmp_path
     assert status not in (None, 0), run.output()
     last = run.error_lines()[-1] if run.error_lines() else ""
     node = platform.node()
-    # The rank named is the one whose watcher spoke first; mpiexec's clean-up, killing the others at once, can
-    # now and then let another's speak first (seen once in about twenty kills): the rank is then wrong, the rest not.
+    # The rank named is the one whose watcher saw its rank go first (see the test below). Before the notes carried
+    # that time, the first note to arrive named it, and another rank was named about once in twenty kills; that was
+    # not seen again in 28 kills here, with or without the times, so whether they cure it is unproven: any rank passes.
     assert re.match(r"error: rank [0-2] on host %s died \(killed, signal 9\)" % re.escape(node), last), run.output()
     saved = re.search(r"generation ([0-9]+) is saved in (\S+); continue with: (.+)$", last)
     assert saved, last
@@ -177,6 +179,39 @@ def test_a_killed_worker_is_named_with_what_is_saved_and_what_continues(tmp_path
     assert saved.group(3).startswith("python ") and saved.group(3).endswith(" --resume"), last
     assert "note: rank" not in run.output(), run.output()  # the watchers' notes are the launcher's to read
     assert_nothing_left(str(tmp_path))
+
+
+WATCHED_RANK = """
+import sys, time
+import mpi_launch
+mpi_launch.watch_this_rank(int(sys.argv[1]))
+print("watched", flush=True)
+time.sleep(60)
+"""
+
+
+def test_the_rank_named_is_the_one_whose_watcher_saw_it_go_first():
+    """Each watcher's note says when it saw its rank go; the launcher names the earliest, not the first to arrive
+    (mpiexec forwards the ranks' output in no set order when it ends the others at once)."""
+    import mpi_launch
+
+    outcome = mpi_launch.LaunchOutcome(hydra_exit="killed, signal 9")
+    for rank in (3, 1):  # rank 3 killed first, its note read last
+        process = subprocess.Popen([sys.executable, "-c", WATCHED_RANK, str(rank)], cwd=ROOT, stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True)
+        assert process.stdout.readline() == "watched\n"
+        killed_at = time.time()
+        process.kill()
+        process.wait()
+        note = process.stderr.read()  # the watcher holds the pipe until it has spoken
+        gone = mpi_launch.rank_gone(note.strip())
+        assert gone and gone[0] == rank and killed_at - 1 < gone[3] < time.time(), note
+        outcome.gone.insert(0, gone)
+        time.sleep(0.05)
+    assert outcome.died().startswith("rank 3 on host %s died (killed, signal 9); pid " % platform.node())
+    # A watcher whose clock gave no time is placed as its note came
+    outcome.gone = [(2, "h2", 20, None), (4, "h4", 40, None)]
+    assert outcome.died().startswith("rank 2 on host h2 died")
 
 
 def test_restarts_continue_a_run_whose_worker_died_and_it_is_the_uninterrupted_run(tmp_path):
