@@ -219,7 +219,9 @@ TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
     # The named ant trains the same linear policy without estool's t/1000 input: its training episodes stop at 300
     # steps, so the time would reach 0.3 in training and 1 in the evaluations. Files name the network they hold,
     # so model.py replays these and estool's (64, 32) ones alike.
-    "bullet_ant": types.MappingProxyType(dict(_ANT_RECIPE, time_input=False)),
+    # Its sigma is 0.03 (the gym id's 0.04 gave 1935.0 and 1955.9 here, 0.03 gave 1973.3 and 1968.9).
+    "bullet_ant": types.MappingProxyType(dict(_ANT_RECIPE, time_input=False, optimizer_settings=types.MappingProxyType(
+        dict(_ANT_RECIPE["optimizer_settings"], sigma_init=0.03)))),
     # BipedalWalker pays -100 for a fall: in training that cost is cancelled (a negative fall penalty), so
     # trying a stride is not worse than standing still; the evaluations keep it.
     "biped": types.MappingProxyType({
