@@ -195,11 +195,13 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     without = train.parse_settings([HOPPER, "--recipe", "0"])
     assert dataclasses.replace(without, recipe=True) == train.Settings(game=HOPPER)
     assert without.run_name == "bullet_hopper.cma.1.32" and train.game_of(without) is config.get_game(HOPPER)
-    # The named ant trains the ant's recipe without estool's time input; AntBulletEnv-v0 never had one.
+    # The named ant trains the ant's recipe without estool's time input (AntBulletEnv-v0 never had one) and with
+    # a narrower search.
     ant, ant_by_id = train.parse_settings(["bullet_ant", "-n", "2", "-t", "64"]), train.parse_settings(
         ["AntBulletEnv-v0", "-n", "2", "-t", "64"])
     assert ant.run_name == "bullet_ant-h0-notime.pepg.1.128" and train.game_of(ant).time_factor == 0
-    assert dataclasses.replace(ant, game="AntBulletEnv-v0", time_input=None) == ant_by_id
+    assert (ant.sigma_init, ant_by_id.sigma_init) == (0.03, 0.04)
+    assert dataclasses.replace(ant, game="AntBulletEnv-v0", time_input=None, sigma_init=0.04) == ant_by_id
 
 
 def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay():
