@@ -184,8 +184,8 @@ GENERATIONS_FAULTS = """
 import resource, sys
 import numpy as np
 import es, mpi_launch
-if sys.argv[1] == "keep":
-    assert mpi_launch.keep_freed_memory()
+if sys.argv[1] == "keep" and not mpi_launch.keep_freed_memory():
+    sys.exit("no mallopt")
 optimizer = es.PEPG(641, popsize=256, seed=3)
 def generation():
     optimizer.ask()
@@ -200,13 +200,15 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 
 
 def test_a_rank_keeps_the_memory_a_generation_frees_for_the_next():
-    import ctypes
-    if not hasattr(ctypes.CDLL(None), "mallopt"):
-        pytest.skip("this C library has no mallopt: the allocator is left as it is")
     # Page faults of 20 generations of the replica's ask and tell at population 256, 641 parameters
-    faults = {how: int(subprocess.run([sys.executable, "-c", GENERATIONS_FAULTS, how], cwd=ROOT, check=True,
-                                      capture_output=True, text=True).stdout)
-              for how in ("keep", "default")}
+    faults = {}
+    for how in ("keep", "default"):
+        counted = subprocess.run([sys.executable, "-c", GENERATIONS_FAULTS, how], cwd=ROOT, capture_output=True,
+                                 text=True)
+        if "no mallopt" in counted.stderr:
+            pytest.skip("this C library has no mallopt: the allocator is left as it is")
+        assert counted.returncode == 0, counted.stderr
+        faults[how] = int(counted.stdout)
     assert faults["keep"] * 4 < faults["default"], faults
 
 
