@@ -35,6 +35,9 @@ def workspace(tmp_path_factory):
     return directory
 
 
+PNG_END = b"IEND\xaeB`\x82"  # the last chunk of every PNG, with its CRC
+
+
 def png_size(data):
     """(width, height) of PNG bytes; fails unless they are a PNG."""
     assert data[:8] == PNG_SIGNATURE and data[12:16] == b"IHDR", data[:16]
@@ -136,7 +139,11 @@ def test_summary_matches_the_run_files(workspace):
 
 @pytest.mark.parametrize("delay_s", [0.3, 0.7, 1.1, 1.5, 1.9])
 def test_cli_stopped_at_any_moment_ends_in_one_line_and_leaves_no_partial_image(delay_s, tmp_path):
-    """SIGINT while importing, reading, drawing or writing: status 130 and one line, or the whole image."""
+    """SIGINT while importing, reading, drawing or writing: status 130 and one line, or the whole image.
+
+    A stop that comes after the image is renamed into place (while the summary prints) still ends
+    in status 130, with the whole image there: what must never be left is a part of one.
+    """
     columns = list(plot_progress.HISTORY_COLUMNS)
     (tmp_path / "run.hist.json").write_text(json.dumps(
         {"meta": {}, "columns": columns, "rows": [[g, 1.0 + g, g, g - 1, g + 1, 0.1] for g in range(50)]}))
@@ -151,10 +158,12 @@ def test_cli_stopped_at_any_moment_ends_in_one_line_and_leaves_no_partial_image(
     stdout, stderr = process.communicate(timeout=60)
     if process.returncode in (0, -signal.SIGINT):  # it finished first (-SIGINT: in the interpreter's shutdown)
         assert stderr == "" and os.listdir(out_dir) == ["p.png"]
-        assert png_size((out_dir / "p.png").read_bytes()) == (3600, 2400)
     else:
         assert process.returncode == 130 and stderr == "stopped: interrupted by SIGINT\n", stderr
-        assert os.listdir(out_dir) == []
+        assert os.listdir(out_dir) in ([], ["p.png"])
+    if os.listdir(out_dir):
+        image = (out_dir / "p.png").read_bytes()
+        assert png_size(image) == (3600, 2400) and image.endswith(PNG_END), image[-12:]
 
 
 def test_cli_bounds_dpi_and_says_so(tmp_path):
