@@ -625,6 +625,10 @@ class PEPG(MeanCentredStrategy):
     the mean, and an elite variant (elite_ratio > 0: the mean moves to the average of the best
     rows instead of following the gradient; learning_rate is then unused).
 
+    top_directions < 1 (ARS's "top-performing directions", Mania et al. 2018): the mean's step
+    uses only that share of the mirrored pairs, those whose better side scored highest; the
+    others still count in the ranks, the baseline and sigma's update.
+
     average_baseline=True: popsize even, baseline = mean fitness.  False: popsize odd, row 0 is
     the mean itself and its fitness is the baseline.  Rows then are [mean,] mean + eps_k for
     k < popsize // 2, then mean - eps_k.  Defaults are estool's class defaults.
@@ -634,7 +638,7 @@ class PEPG(MeanCentredStrategy):
                  sigma_limit=0.01, sigma_max_change=0.2, learning_rate=0.01,
                  learning_rate_decay=0.9999, learning_rate_limit=0.01, elite_ratio=0.0,
                  popsize=256, average_baseline=True, weight_decay=0.01, rank_fitness=True,
-                 forget_best=True, seed=None, x0=None, update_rule="adam"):
+                 forget_best=True, seed=None, x0=None, update_rule="adam", top_directions=1.0):
         super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0, learning_rate,
                          learning_rate_decay, learning_rate_limit, rank_fitness, update_rule)
         self._init_sigma_schedule(sigma_init, sigma_decay, sigma_limit)
@@ -653,6 +657,8 @@ class PEPG(MeanCentredStrategy):
         self.elite_popsize = int(2 * self.batch_size * self.elite_ratio)
         if self.elite_ratio > 0 and self.elite_popsize < 1:
             raise ValueError(f"elite_ratio {self.elite_ratio} keeps no row of {self.popsize}")
+        self.top_directions = _require_real("top_directions", top_directions, 0.0, 1.0, low_open=True)
+        self.top_pairs = max(1, round(self.batch_size * self.top_directions))
         self.sigma = np.full(self.num_params, self.sigma_init)
 
     def _row_offset(self):
@@ -691,7 +697,8 @@ class PEPG(MeanCentredStrategy):
             elite_rows = np.argsort(-pair_fitness, kind="stable")[:self.elite_popsize]
             self.mu = self.mu + np.concatenate([epsilon, -epsilon])[elite_rows].mean(axis=0)
         elif scale > 0:
-            self._step_mean((plus - minus) @ epsilon / (2 * self.batch_size * scale))
+            pairs = self._pairs_followed(plus, minus)
+            self._step_mean((plus[pairs] - minus[pairs]) @ epsilon[pairs] / (2 * self.top_pairs * scale))
 
         if self.sigma_alpha > 0 and scale > 0:
             sigma = self.sigma
@@ -705,6 +712,14 @@ class PEPG(MeanCentredStrategy):
             self.sigma = np.where(self.sigma > self.sigma_limit,
                                   self.sigma * self.sigma_decay, self.sigma)
         self._decay_learning_rate()
+
+    def _pairs_followed(self, plus, minus):
+        """The mirrored pairs the mean's step follows, in their own order: all of them, or the
+        top_pairs whose better side is highest (ties: the earlier pair)."""
+        if self.top_pairs == self.batch_size:
+            return slice(None)
+        best_side = np.maximum(plus, minus)
+        return np.sort(np.argsort(-best_side, kind="stable")[:self.top_pairs])
 
     def rms_stdev(self):
         return float(np.sqrt(np.mean(self.sigma * self.sigma)))
@@ -874,7 +889,8 @@ OPTIMIZERS = {spec.name: spec for spec in (
     OptimizerSpec("pepg", PEPG, {"sigma_decay": 0.999, "sigma_alpha": 0.20, "sigma_limit": 0.02,
                                  "learning_rate": 0.01, "learning_rate_decay": 1.0,
                                  "learning_rate_limit": 0.01, "weight_decay": 0.005},
-                  _MEAN_FOLLOWING, "PEPG: a per-parameter sigma, mirrored samples, the mean follows a gradient"),
+                  _MEAN_FOLLOWING | {"top_directions"},
+                  "PEPG: a per-parameter sigma, mirrored samples, the mean follows a gradient"),
     OptimizerSpec("ses", PEPG, {"sigma_decay": 0.999, "sigma_alpha": 0.20, "sigma_limit": 0.02,
                                 "elite_ratio": 0.1, "weight_decay": 0.005},
                   frozenset({"sigma_decay"}), "PEPG's elite variant: the mean moves to the best 10%"),

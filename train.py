@@ -60,7 +60,8 @@ import run_log
 # option's name in es.py; weight_decay and sigma_init every optimizer takes.
 OPTIMIZER_OPTION_SETTINGS = {"sigma_decay": "sigma_decay", "antithetic": "antithetic", "cma_diagonal": "diagonal",
                              "update_rule": "update_rule", "learning_rate": "learning_rate",
-                             "learning_rate_decay": "learning_rate_decay", "learning_rate_limit": "learning_rate_limit"}
+                             "learning_rate_decay": "learning_rate_decay", "learning_rate_limit": "learning_rate_limit",
+                             "top_directions": "top_directions"}
 TRAIN_STREAM, EVAL_STREAM = 0, 1
 JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
 # Short episodes travel several to a message (JobDispatcher.batch_size): rank 0 spends about MESSAGE_COST_S of CPU
@@ -172,6 +173,9 @@ class Settings:
                 "--learning_rate_limit; optimizer default (1: constant) if unset"})
     learning_rate_limit: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "the rate below which --learning_rate_decay stops (needed with it)"})
+    top_directions: float = dataclasses.field(default=1.0, metadata={
+        "help": "pepg's mean follows only this share of its mirrored pairs, those whose better side scored highest "
+                "(ARS's top directions); 1: all of them"})
     cma_diagonal: bool = dataclasses.field(default=False, metadata={
         "help": "separable (diagonal) CMA-ES at any size: learns faster, costs O(n); automatic above 1000 parameters"})
     common_seeds: bool = dataclasses.field(default=False, metadata={
@@ -462,6 +466,8 @@ def check_values(settings):
         raise UsageError("the population n x t must be at least 2: raise -n or -t")
     if not SIGMA_INIT_RANGE[0] <= settings.sigma_init <= SIGMA_INIT_RANGE[1]:
         raise UsageError("--sigma_init must be from %g to %g, got %s" % (*SIGMA_INIT_RANGE, settings.sigma_init))
+    if not 0 < settings.top_directions <= 1:
+        raise UsageError("--top_directions must be a share in (0, 1], got %s" % settings.top_directions)
     for name in ("sigma_decay", "learning_rate_decay"):  # per-generation factors
         factor = getattr(settings, name)
         if factor is not None and not 0 < factor <= 1:

@@ -32,6 +32,11 @@ FACTORIES = {
                                          learning_rate=0.1, weight_decay=0.0, forget_best=False,
                                          update_rule=es.Adam(NUM_PARAMS, beta1=0.9), seed=seed,
                                          **kw),
+    "pepg_top": lambda seed=1, **kw: es.PEPG(NUM_PARAMS, sigma_init=1.0, popsize=32, top_directions=0.25,
+                                             learning_rate=0.2, learning_rate_decay=0.98,
+                                             learning_rate_limit=1e-4, sigma_decay=0.98, sigma_limit=1e-3,
+                                             weight_decay=0.0, forget_best=False, update_rule="clipup",
+                                             seed=seed, **kw),
     "ses": lambda seed=1, **kw: es.PEPG(NUM_PARAMS, sigma_init=1.0, popsize=32, elite_ratio=0.2,
                                         sigma_decay=0.98, sigma_limit=1e-6, weight_decay=0.0,
                                         forget_best=False, seed=seed, **kw),
@@ -49,7 +54,7 @@ FACTORIES = {
     "snes": lambda seed=1, **kw: es.SNES(NUM_PARAMS, sigma_init=1.0, popsize=16, forget_best=False, seed=seed,
                                          **kw),
 }
-SOLVING = ["cma", "pepg", "ses", "openes", "ga", "snes"]
+SOLVING = ["cma", "pepg", "pepg_top", "ses", "openes", "ga", "snes"]
 
 
 def run_generations(solver, num_generations, fitness_fn=population_fitness):
@@ -58,7 +63,7 @@ def run_generations(solver, num_generations, fitness_fn=population_fitness):
     return solver
 
 
-@pytest.mark.parametrize("name,tolerance", [("cma", 1e-6), ("pepg", 1e-3), ("ses", 1e-3),
+@pytest.mark.parametrize("name,tolerance", [("cma", 1e-6), ("pepg", 1e-3), ("pepg_top", 1e-2), ("ses", 1e-3),
                                             ("openes", 1e-2), ("ga", 1e-3), ("snes", 1e-3)])
 def test_solves_sphere(name, tolerance):
     solver = run_generations(FACTORIES[name](), 300)
@@ -346,6 +351,8 @@ def test_make_optimizer_presets(name):
     (lambda: es.PEPG(3, popsize=6, average_baseline=False), "odd popsize"),
     (lambda: es.SimpleGA(3, popsize=5, elite_ratio=0.1), "elite_ratio"),
     (lambda: es.PEPG(3, sigma_max_change=1.5), "sigma_max_change"),
+    (lambda: es.PEPG(3, top_directions=0.0), "top_directions"),
+    (lambda: es.PEPG(3, top_directions=1.5), "top_directions"),
     (lambda: es.OpenES(3, weight_decay=-0.1), "weight_decay"),
     (lambda: es.OpenES(3, x0=[1.0, 2.0]), "x0"),
     (lambda: es.OpenES(3, update_rule="rmsprop"), "update_rule"),
@@ -366,3 +373,27 @@ def test_tell_checks_its_input():
         solver.tell(np.zeros(3))
     with pytest.raises(ValueError, match="state is for"):
         es.PEPG(3, popsize=4).set_state(solver.get_state())
+
+
+def test_pepg_top_directions_step_the_mean_along_the_best_pairs_only():
+    """4 mirrored pairs, top_directions 0.5: the step is SGD's along pairs 1 and 2 (best sides 8
+    and 7), from the ranks of all 8 rows; sigma's update is the one of all pairs."""
+    fitness = np.array([1.0, 8.0, 2.0, 3.0, 4.0, 5.0, 7.0, 6.0])  # pair k is rows k and 4 + k
+
+    def told(top_directions):
+        solver = es.PEPG(3, sigma_init=0.5, popsize=8, learning_rate=0.1, weight_decay=0.0, update_rule="sgd",
+                         top_directions=top_directions, seed=5)
+        solutions = solver.ask()
+        start = solver.current_param().copy()
+        solver.tell(fitness)
+        return solver, solutions, start
+
+    solver, solutions, start = told(0.5)
+    epsilon = (solutions[:4] - solutions[4:]) / 2
+    ranks = es.centered_ranks(fitness)
+    gradient = ((ranks[1] - ranks[5]) * epsilon[1] + (ranks[2] - ranks[6]) * epsilon[2]) / (2 * 2)
+    np.testing.assert_allclose(solver.current_param() - start, 0.1 * (1 - 0.9) * gradient, rtol=1e-12)
+    every_pair, _, _ = told(1.0)
+    assert not np.allclose(every_pair.current_param(), solver.current_param())
+    np.testing.assert_array_equal(every_pair.sigma, solver.sigma)
+    assert solver.top_pairs == 2 and es.PEPG(3, popsize=8, top_directions=0.01).top_pairs == 1

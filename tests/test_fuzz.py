@@ -540,6 +540,7 @@ TRAIN_NONSENSE = {
     "--sigma_decay": ["0", "-1", "1.5", "nan", "inf", "1e308"],
     "--weight_decay": ["-1", "nan", "inf", "-1e308"],
     "--learning_rate": ["0", "-1", "nan", "inf", "-1e-320"],
+    "--top_directions": ["0", "-1", "1.5", "nan", "inf", "-inf", "1e308", "abc"],
     "--generations": ["0", "-1", "1000000000000000000000000", "1e308", "abc"],
     "--steps": ["0", "-1", "1000000000000000000000000", "1e308", "abc"],
     "--time_limit": ["0", "-1", "nan", "inf", "-1e-320", "1e308"],
@@ -551,8 +552,8 @@ TRAIN_NONSENSE = {
     "--progress_weight": ["-1", "nan", "inf", "1e308", "2"],  # 2: the fuzz game is no pybullet walker
     "-s": ["-1", "-1000000000000", "1e308", "abc"],
 }
-# What each flag needs beside it to be checked at all (-o pepg takes --learning_rate and --sigma_decay).
-TRAIN_CONTEXT = {"--learning_rate": ["-o", "pepg"], "--sigma_decay": ["-o", "pepg"],
+# What each flag needs beside it to be checked at all (-o pepg takes --learning_rate, --sigma_decay, --top_directions).
+TRAIN_CONTEXT = {"--learning_rate": ["-o", "pepg"], "--sigma_decay": ["-o", "pepg"], "--top_directions": ["-o", "pepg"],
                  "--train_max_steps_final": ["--train_max_steps", "100"]}
 
 
