@@ -634,6 +634,8 @@ class PEPG(MeanCentredStrategy):
     k < popsize // 2, then mean - eps_k.  Defaults are estool's class defaults.
     """
 
+    top_directions = 1.0  # what a PEPG pickled before the option existed (checkpoints) follows: every pair
+
     def __init__(self, num_params, sigma_init=0.10, sigma_alpha=0.20, sigma_decay=0.999,
                  sigma_limit=0.01, sigma_max_change=0.2, learning_rate=0.01,
                  learning_rate_decay=0.9999, learning_rate_limit=0.01, elite_ratio=0.0,
@@ -658,7 +660,6 @@ class PEPG(MeanCentredStrategy):
         if self.elite_ratio > 0 and self.elite_popsize < 1:
             raise ValueError(f"elite_ratio {self.elite_ratio} keeps no row of {self.popsize}")
         self.top_directions = _require_real("top_directions", top_directions, 0.0, 1.0, low_open=True)
-        self.top_pairs = max(1, round(self.batch_size * self.top_directions))
         self.sigma = np.full(self.num_params, self.sigma_init)
 
     def _row_offset(self):
@@ -698,7 +699,8 @@ class PEPG(MeanCentredStrategy):
             self.mu = self.mu + np.concatenate([epsilon, -epsilon])[elite_rows].mean(axis=0)
         elif scale > 0:
             pairs = self._pairs_followed(plus, minus)
-            self._step_mean((plus[pairs] - minus[pairs]) @ epsilon[pairs] / (2 * self.top_pairs * scale))
+            differences = plus[pairs] - minus[pairs]
+            self._step_mean(differences @ epsilon[pairs] / (2 * len(differences) * scale))
 
         if self.sigma_alpha > 0 and scale > 0:
             sigma = self.sigma
@@ -712,6 +714,11 @@ class PEPG(MeanCentredStrategy):
             self.sigma = np.where(self.sigma > self.sigma_limit,
                                   self.sigma * self.sigma_decay, self.sigma)
         self._decay_learning_rate()
+
+    @property
+    def top_pairs(self):
+        """How many mirrored pairs the mean's step follows (at least one)."""
+        return max(1, round(self.batch_size * self.top_directions))
 
     def _pairs_followed(self, plus, minus):
         """The mirrored pairs the mean's step follows, in their own order: all of them, or the

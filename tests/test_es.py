@@ -397,3 +397,15 @@ def test_pepg_top_directions_step_the_mean_along_the_best_pairs_only():
     assert not np.allclose(every_pair.current_param(), solver.current_param())
     np.testing.assert_array_equal(every_pair.sigma, solver.sigma)
     assert solver.top_pairs == 2 and es.PEPG(3, popsize=8, top_directions=0.01).top_pairs == 1
+
+
+def test_a_pepg_pickled_before_top_directions_existed_follows_every_pair():
+    solver, older = es.PEPG(4, popsize=8, seed=3), es.PEPG(4, popsize=8, seed=3)
+    del older.top_directions  # as a checkpoint of the code before the option unpickles
+    older = pickle.loads(pickle.dumps(older))
+    fitness = np.arange(8.0)[::-1]
+    for optimizer in (solver, older):
+        optimizer.ask()
+        optimizer.tell(fitness)
+    np.testing.assert_array_equal(older.current_param(), solver.current_param())
+    assert "top_directions" not in vars(older) and older.top_pairs == 4
