@@ -309,6 +309,21 @@ def test_normalised_resume_equals_the_uninterrupted_run_and_counts_steps(tmp_pat
     assert all(row["steps"] > row["train_steps"] for row in rows if row["eval_score"] is not None)
 
 
+def test_top_directions_keep_one_history_for_every_layout_and_across_a_resume(tmp_path):
+    """--top_directions 0.5 (2 of the 4 pairs of population 8) over real MPI ranks: one run straight, one stopped
+    at generation 2 and resumed on another layout, equal; the same run following every pair is another history."""
+    top = HOPPER_QUICK + ["--top_directions", "0.5"]
+    run_train(top + ["-n", "2", "-t", "4", "--generations", "4"], tmp_path / "straight")
+    run_train(top + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
+    run_train(top + ["-n", "4", "-t", "2", "--generations", "4", "--resume"], tmp_path / "resumed", (MPIEXEC, "-n", "3"))
+    run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--generations", "4"], tmp_path / "every_pair")
+    straight = hopper_history(tmp_path / "straight")
+    assert straight == hopper_history(tmp_path / "resumed") and len(straight) == 4
+    assert straight != hopper_history(tmp_path / "every_pair")
+    assert load(tmp_path / "straight", HOPPER_RUN, ".json")["params"] == \
+        load(tmp_path / "resumed", HOPPER_RUN, ".json")["params"]
+
+
 def test_steps_budget_stops_the_run_and_a_resume_counts_the_steps_it_has(tmp_path):
     first = run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--steps", "1500"], tmp_path)
     assert "training steps taken (--steps 1500)" in first.stdout
