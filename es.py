@@ -15,7 +15,7 @@ Every optimizer MAXIMISES fitness and is used the same way::
 
 Common surface: ``num_params``, ``popsize``, ``generation``, ``ask()``, ``tell(fitness)``,
 ``result()``, ``current_param()`` (the distribution mean; the best elite for the GA),
-``best_param()``, ``set_mu(params)``, ``rms_stdev()``, ``candidate(j)``, ``generation_seed``,
+``best_param()``, ``set_mu(params)``, ``rms_stdev()``, ``candidate(j)``, ``population_basis()``, ``generation_seed``,
 ``get_state()`` / ``set_state(state)`` and the module function ``restore(state)``.
 Optimizers are also plain picklable objects: ``pickle.loads(pickle.dumps(solver))``
 continues bit-identically.
@@ -380,6 +380,14 @@ class EvolutionStrategy:
             raise IndexError(f"candidate index {index} outside 0..{self.popsize - 1}")
         return self._rebuild(index)
 
+    def population_basis(self):
+        """Arrays the pending population is computed from, element by element (exactly rounded operations,
+        so equal arrays give the same population on any machine): a digest of them tells two replicas'
+        populations apart, reading less than the population itself where its rows are mirrored."""
+        if self._solutions is None:
+            raise RuntimeError("population_basis() needs a pending generation: call ask() first")
+        return self._basis()
+
     def result(self):
         """(best_params, best_fitness, current_generation_best_fitness, rms_stdev), like estool."""
         return (self.best_param(), self.best_fitness, self.current_best_fitness, self.rms_stdev())
@@ -447,6 +455,9 @@ class EvolutionStrategy:
 
     def _sample(self, generation_seed):
         raise NotImplementedError
+
+    def _basis(self):
+        return (self._solutions,)
 
     def _rebuild(self, index):
         raise NotImplementedError
@@ -596,6 +607,9 @@ class OpenES(MeanCentredStrategy):
         solutions += self.mu  # mu + sigma * noise, with one array fewer made (every rank asks every generation)
         return solutions, noise
 
+    def _basis(self):
+        return self.mu, np.array([self.sigma]), self._noise[:self._num_streams()]  # the mirrored rows negate these
+
     def _rebuild(self, index):
         stream = index % self._num_streams()
         noise = _row_generator(self.generation_seed, stream).standard_normal(self.num_params)
@@ -674,6 +688,9 @@ class PEPG(MeanCentredStrategy):
         np.add(self.mu, epsilon, out=solutions[offset:offset + self.batch_size])
         np.subtract(self.mu, epsilon, out=solutions[offset + self.batch_size:])
         return solutions, epsilon
+
+    def _basis(self):
+        return self.mu, self._noise  # rows: [mu,] mu + epsilon, mu - epsilon
 
     def _rebuild(self, index):
         pair_row = index - self._row_offset()
@@ -769,6 +786,9 @@ class SNES(EvolutionStrategy):
         solutions = self.sigma * noise
         solutions += self.mu
         return solutions, noise
+
+    def _basis(self):
+        return self.mu, self.sigma, self._noise[:self.popsize // 2]  # the mirrored rows negate these
 
     def _rebuild(self, index):
         pair = index % (self.popsize // 2)

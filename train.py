@@ -74,6 +74,9 @@ MESSAGE_COST_S = 100e-6
 MASTER_LOAD_TARGET = 0.01
 STOP_GRACE_S = 10.0  # how long workers told to stop may take to finish the episode they are in
 SYNC_INTERVAL_S = 1.0  # how often the journal and checkpoint are synced to disk (a kill needs no sync; a power cut)
+# .hist.json and .log.json, which the journal can always rebuild, are rewritten during a run at most this often
+# (and whole at every stop): early in a run a rewrite would otherwise come every generation.
+TABLE_REWRITE_INTERVAL_S = 1.0
 # Once every job of a generation is given, a result only ends the generation if it is the last, and nothing waits on
 # the others: the master then sleeps up to this share of the generation so far, or of the last one if that was longer
 # (at most GATHER_SLEEP_MAX_S), between looks, so the last result waits unseen at most that share (bench/master.py:
@@ -639,7 +642,7 @@ def episode_job_seed(run_seed, stream, generation, index):
 
 def arrays_digest(*arrays):
     """A checksum of the arrays' exact float64 values, chained in order. It only has to tell two replicas'
-    candidates apart, so CRC-32 will do: it reads a 256 x 641 population in a sixth of blake2b's time, and
+    candidates apart, so CRC-32 will do: it reads a 128 x 641 noise matrix in a sixth of blake2b's time, and
     every rank computes it every generation."""
     checksum = 0
     for array in arrays:
@@ -690,11 +693,14 @@ class Evolution:
         return self.optimizer.current_param() if job.evaluation else self.candidates()[index]
 
     def state_digest(self):
-        """A digest of everything a job of this generation is built from: the candidates and the mean."""
+        """A digest of everything a job of this generation is built from: the candidates (through the arrays
+        they are computed from, es's population_basis), the mean and the observation normalisation."""
         if self._state_digest is None:
+            self.candidates()
             normalization = self.observation_normalization()
             extra = () if normalization is None else (normalization.mean, normalization.std)
-            self._state_digest = arrays_digest(self.candidates(), self.optimizer.current_param(), *extra)
+            self._state_digest = arrays_digest(*self.optimizer.population_basis(), self.optimizer.current_param(),
+                                               *extra)
         return self._state_digest
 
     def conclude(self, fitness, eval_score, episode_cap, retrain, observation_stats=None):
@@ -1060,9 +1066,11 @@ class RunRecord:
         # run: kept here, not in the replicated Evolution, so a stop changes nothing a resume continues.
         self.best_at_stop = None
         self.sinks = []
-        # How many rows .hist.json and .log.json hold: rewriting a whole table every generation would cost
-        # O(run length) a generation, so .hist.json is rewritten once 2% more rows have come (and at the stop).
+        # How many rows .hist.json and .log.json hold, and when each was last rewritten: rewriting a whole table
+        # every generation would cost O(run length) a generation, so during a run .hist.json is rewritten once
+        # 2% more rows have come and TABLE_REWRITE_INTERVAL_S has passed (and at every stop).
         self.rows_written = {"history": 0, "evaluations": 0}
+        self.rewritten_at = {"history": -math.inf, "evaluations": -math.inf}
         self.row_texts = {"history": [], "evaluations": []}  # (row, its positional JSON) of the rows made JSON so far
         self.best_written = None  # (score, generation) of the .best.json on disk
         self.current_written = None  # the generation of the NAME.json on disk
@@ -1226,12 +1234,19 @@ class RunRecord:
         self.current_written = evolution.generation
 
     def write_tables(self, evolution, meta=None, everything=True):
-        """.hist.json and .log.json: when they lack a row (`everything`), else when enough new rows have come."""
+        """.hist.json and .log.json: when they lack a row (`everything`), else when enough new rows have come
+        and the last rewrite is TABLE_REWRITE_INTERVAL_S old."""
         meta = meta or self.describe(evolution)
+        now = time.monotonic()
         for role, columns, rows, due in (
                 ("history", self.HISTORY_COLUMNS, self.history_rows, max(1, len(self.history_rows) // 50)),
                 ("evaluations", self.EVALUATION_COLUMNS, self.evaluation_rows, 1)):
-            if len(rows) - self.rows_written[role] >= (1 if everything else due) or not os.path.exists(self.paths[role]):
+            new_rows = len(rows) - self.rows_written[role]
+            if everything:
+                wanted = new_rows >= 1
+            else:
+                wanted = new_rows >= due and now - self.rewritten_at[role] >= TABLE_REWRITE_INTERVAL_S
+            if wanted or not os.path.exists(self.paths[role]):
                 texts = self.row_texts[role]
                 if len(texts) > len(rows) or (texts and texts[-1][0] is not rows[len(texts) - 1]):
                     texts.clear()  # the rows were replaced (a resume): their texts are made again
@@ -1241,6 +1256,7 @@ class RunRecord:
                     run_files.json_line(meta), run_files.json_line(list(columns)),
                     ",".join(text for _, text in texts))).encode("utf-8"), sync=False)
                 self.rows_written[role] = len(rows)
+                self.rewritten_at[role] = now
 
 
 def named_row(columns, row):

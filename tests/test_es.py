@@ -231,6 +231,36 @@ def test_candidate_rebuilds_each_row(name):
         solver.candidate(0)
 
 
+@pytest.mark.parametrize("name", sorted(FACTORIES))
+def test_the_population_basis_changes_whenever_the_population_does(name):
+    """What train.py digests to tell replicas apart: a replica whose population differs in one bit must have
+    a different basis, and the basis is never bigger than the population and the mean together."""
+    solver = run_generations(FACTORIES[name](), 2)
+    twin = pickle.loads(pickle.dumps(solver))
+    population = solver.ask()
+    basis = solver.population_basis()
+    twin.ask()
+    assert all(np.array_equal(a, b) for a, b in zip(basis, twin.population_basis()))
+    assert sum(np.size(array) for array in basis) <= population.size + 2 * solver.num_params + 1
+
+    def drifted(change):
+        replica = pickle.loads(pickle.dumps(solver))
+        replica.tell(np.zeros(solver.popsize))  # any fitness; replica and twin stay alike but for the change
+        twin_replica = pickle.loads(pickle.dumps(replica))
+        change(replica)
+        return (replica.ask(), replica.population_basis()), (twin_replica.ask(), twin_replica.population_basis())
+
+    changes = [lambda replica: replica.set_mu(np.nextafter(replica.current_param(), np.inf))]  # one ulp
+    if isinstance(getattr(solver, "sigma", None), (float, np.ndarray)):
+        changes.append(lambda replica: setattr(replica, "sigma", np.nextafter(replica.sigma, np.inf)))
+    for change in changes:
+        (population, basis), (twin_population, twin_basis) = drifted(change)
+        assert not np.array_equal(population, twin_population)
+        assert not all(np.array_equal(a, b) for a, b in zip(basis, twin_basis))
+    with pytest.raises(RuntimeError):
+        FACTORIES[name]().population_basis()
+
+
 def test_candidate_for_pepg_average_baseline_and_plain_openes():
     for solver in (es.PEPG(6, popsize=8, seed=3), es.OpenES(6, popsize=7, seed=3),
                    es.PEPG(6, popsize=9, average_baseline=False, seed=3)):

@@ -212,6 +212,33 @@ def test_a_rank_keeps_the_memory_a_generation_frees_for_the_next():
     assert faults["keep"] * 4 < faults["default"], faults
 
 
+def test_the_tables_are_rewritten_at_most_once_a_second_during_a_run_and_whole_at_its_stop(tmp_path, monkeypatch):
+    import json
+
+    import train
+
+    settings = train.parse_settings([GAME, "--log_dir", str(tmp_path)])
+    game = train.game_of(settings)
+    record, evolution = train.RunRecord(settings, game), train.new_evolution(settings, game)
+    clock = [1000.0]
+    monkeypatch.setattr(train.time, "monotonic", lambda: clock[0])
+
+    def rows_on_disk():
+        with open(record.paths["history"]) as stream:
+            return [row[0] for row in json.load(stream)["rows"]]
+
+    on_disk = []
+    for generation, at_s in enumerate((0.0, 0.4, 0.9, 1.0, 1.5, 1.99, 2.0, 2.3)):
+        clock[0] = 1000.0 + at_s
+        record.history_rows.append(dict.fromkeys(record.HISTORY_COLUMNS, 0.5) | {"generation": generation})
+        record.write_tables(evolution, everything=False)
+        on_disk.append(rows_on_disk())
+    # The first row makes the file; then a rewrite each time a second has passed since the last.
+    assert on_disk == [[0], [0], [0], [0, 1, 2, 3], [0, 1, 2, 3], [0, 1, 2, 3], list(range(7)), list(range(7))]
+    record.write_tables(evolution)  # a stop's
+    assert rows_on_disk() == list(range(8))
+
+
 def test_the_generation_digest_sees_one_changed_bit_anywhere():
     import numpy as np
     import train
@@ -230,15 +257,16 @@ def test_the_generation_digest_sees_one_changed_bit_anywhere():
     assert train.arrays_digest(candidates, drifted_mean) != digest
 
 
-@pytest.mark.parametrize("delay_s", ["0", "1.6"])  # 1.6: the master's heartbeat comes before the Resync
-def test_a_drifting_replica_is_resynchronised_and_changes_nothing(tmp_path, monkeypatch, delay_s):
-    arguments = [GAME, "-o", "cma", "-n", "2", "-t", "4", "--generations", "3", "-s", "5"] + QUICK
+# 1.6: the master's heartbeat comes before the Resync; pepg: its digest reads the noise, not the population
+@pytest.mark.parametrize("optimizer,delay_s", [("cma", "0"), ("cma", "1.6"), ("pepg", "0")])
+def test_a_drifting_replica_is_resynchronised_and_changes_nothing(tmp_path, monkeypatch, optimizer, delay_s):
+    arguments = [GAME, "-o", optimizer, "-n", "2", "-t", "4", "--generations", "3", "-s", "5"] + QUICK
     run_train(arguments, tmp_path / "plain")
     monkeypatch.setenv("TRAIN_TEST_PERTURB_REPLICA_OF_RANK", "2")
     monkeypatch.setenv("TRAIN_TEST_RESYNC_DELAY_S", delay_s)
     drifted = run_train(arguments, tmp_path / "drifted")
     assert "resynchronised a worker's optimizer replica 1 time(s)" in drifted.stdout
-    name = "%s.cma.1.8.seed5" % GAME
+    name = "%s.%s.1.8.seed5" % (GAME, optimizer)
     assert comparable(load(tmp_path / "plain", name, ".hist.json")) == comparable(load(tmp_path / "drifted", name, ".hist.json"))
 
 
