@@ -61,7 +61,7 @@ import run_log
 OPTIMIZER_OPTION_SETTINGS = {"sigma_decay": "sigma_decay", "antithetic": "antithetic", "cma_diagonal": "diagonal",
                              "update_rule": "update_rule", "learning_rate": "learning_rate",
                              "learning_rate_decay": "learning_rate_decay", "learning_rate_limit": "learning_rate_limit",
-                             "top_directions": "top_directions"}
+                             "top_directions": "top_directions", "sigma_alpha": "sigma_alpha"}
 TRAIN_STREAM, EVAL_STREAM = 0, 1
 JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
 # Short episodes travel several to a message (JobDispatcher.batch_size): rank 0 spends about MESSAGE_COST_S of CPU
@@ -179,6 +179,9 @@ class Settings:
     top_directions: float = dataclasses.field(default=1.0, metadata={
         "help": "pepg's mean follows only this share of its mirrored pairs, those whose better side scored highest "
                 "(ARS's top directions); 1: all of them"})
+    sigma_alpha: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "the learning rate of pepg's per-parameter sigma (0: sigma moves only by --sigma_decay, as ARS's "
+                "fixed noise); optimizer default (0.2) if unset"})
     cma_diagonal: bool = dataclasses.field(default=False, metadata={
         "help": "separable (diagonal) CMA-ES at any size: learns faster, costs O(n); automatic above 1000 parameters"})
     common_seeds: bool = dataclasses.field(default=False, metadata={
@@ -471,6 +474,8 @@ def check_values(settings):
         raise UsageError("--sigma_init must be from %g to %g, got %s" % (*SIGMA_INIT_RANGE, settings.sigma_init))
     if not 0 < settings.top_directions <= 1:
         raise UsageError("--top_directions must be a share in (0, 1], got %s" % settings.top_directions)
+    if settings.sigma_alpha is not None and not 0 <= settings.sigma_alpha <= 1:
+        raise UsageError("--sigma_alpha must be from 0 to 1, got %s" % settings.sigma_alpha)
     for name in ("sigma_decay", "learning_rate_decay"):  # per-generation factors
         factor = getattr(settings, name)
         if factor is not None and not 0 < factor <= 1:

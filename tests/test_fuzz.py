@@ -541,6 +541,7 @@ TRAIN_NONSENSE = {
     "--weight_decay": ["-1", "nan", "inf", "-1e308"],
     "--learning_rate": ["0", "-1", "nan", "inf", "-1e-320"],
     "--top_directions": ["0", "-1", "1.5", "nan", "inf", "-inf", "1e308", "abc"],
+    "--sigma_alpha": ["-1", "1.5", "nan", "inf", "-inf", "1e308", "abc"],
     "--generations": ["0", "-1", "1000000000000000000000000", "1e308", "abc"],
     "--steps": ["0", "-1", "1000000000000000000000000", "1e308", "abc"],
     "--time_limit": ["0", "-1", "nan", "inf", "-1e-320", "1e308"],
@@ -552,8 +553,10 @@ TRAIN_NONSENSE = {
     "--progress_weight": ["-1", "nan", "inf", "1e308", "2"],  # 2: the fuzz game is no pybullet walker
     "-s": ["-1", "-1000000000000", "1e308", "abc"],
 }
-# What each flag needs beside it to be checked at all (-o pepg takes --learning_rate, --sigma_decay, --top_directions).
+# What each flag needs beside it to be checked at all (-o pepg takes --learning_rate, --sigma_decay, --top_directions,
+# --sigma_alpha).
 TRAIN_CONTEXT = {"--learning_rate": ["-o", "pepg"], "--sigma_decay": ["-o", "pepg"], "--top_directions": ["-o", "pepg"],
+                 "--sigma_alpha": ["-o", "pepg"],
                  "--train_max_steps_final": ["--train_max_steps", "100"]}
 
 

@@ -236,6 +236,8 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["cartpole_swingup", "-o", "pepg", "--top_directions", "0"], "--top_directions must be a share in (0, 1]"),
     (["cartpole_swingup", "-o", "pepg", "--top_directions", "nan"], "--top_directions must be a share in (0, 1]"),
     (["cartpole_swingup", "-o", "openes", "--top_directions", "0.5"], "does not apply to -o openes; it applies to -o pepg"),
+    (["cartpole_swingup", "-o", "pepg", "--sigma_alpha", "-0.1"], "--sigma_alpha must be from 0 to 1"),
+    (["cartpole_swingup", "-o", "cma", "--sigma_alpha", "0"], "does not apply to -o cma; it applies to -o pepg, -o ses"),
     (["cartpole_swingup", "--activation", "swish"], "invalid choice"),
     (["cartpole_swingup", "--progress_weight", "3"], "is not one of pybullet's walkers"),
     (["bullet_hopper", "--train_max_steps", "0"], "--train_max_steps must be at least 1"),
@@ -309,10 +311,11 @@ def test_normalised_resume_equals_the_uninterrupted_run_and_counts_steps(tmp_pat
     assert all(row["steps"] > row["train_steps"] for row in rows if row["eval_score"] is not None)
 
 
-def test_top_directions_keep_one_history_for_every_layout_and_across_a_resume(tmp_path):
-    """--top_directions 0.5 (2 of the 4 pairs of population 8) over real MPI ranks: one run straight, one stopped
-    at generation 2 and resumed on another layout, equal; the same run following every pair is another history."""
-    top = HOPPER_QUICK + ["--top_directions", "0.5"]
+def test_top_directions_and_a_fixed_sigma_keep_one_history_for_every_layout_and_across_a_resume(tmp_path):
+    """--top_directions 0.5 (2 of the 4 pairs of population 8) and --sigma_alpha 0 over real MPI ranks: one run
+    straight, one stopped at generation 2 and resumed on another layout, equal; sigma stays the recipe's 0.04 (its
+    decay is 1); the same run following every pair, its sigma adapted, is another history."""
+    top = HOPPER_QUICK + ["--top_directions", "0.5", "--sigma_alpha", "0"]
     run_train(top + ["-n", "2", "-t", "4", "--generations", "4"], tmp_path / "straight")
     run_train(top + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
     run_train(top + ["-n", "4", "-t", "2", "--generations", "4", "--resume"], tmp_path / "resumed", (MPIEXEC, "-n", "3"))
@@ -320,6 +323,9 @@ def test_top_directions_keep_one_history_for_every_layout_and_across_a_resume(tm
     straight = hopper_history(tmp_path / "straight")
     assert straight == hopper_history(tmp_path / "resumed") and len(straight) == 4
     assert straight != hopper_history(tmp_path / "every_pair")
+    sigma = load(tmp_path / "straight", HOPPER_RUN, ".hist.json")["columns"].index("sigma")
+    assert [row[sigma] for row in load(tmp_path / "straight", HOPPER_RUN, ".hist.json")["rows"]] == [0.04] * 4
+    assert [row[sigma] for row in load(tmp_path / "every_pair", HOPPER_RUN, ".hist.json")["rows"]][-1] != 0.04
     assert load(tmp_path / "straight", HOPPER_RUN, ".json")["params"] == \
         load(tmp_path / "resumed", HOPPER_RUN, ".json")["params"]
 
