@@ -701,7 +701,7 @@ class Evolution:
         """A digest of everything a job of this generation is built from: the candidates (through the arrays
         they are computed from, es's population_basis), the mean and the observation normalisation."""
         if self._state_digest is None:
-            self.candidates()
+            self.candidates()  # population_basis() reads the generation asked of the optimizer
             normalization = self.observation_normalization()
             extra = () if normalization is None else (normalization.mean, normalization.std)
             self._state_digest = arrays_digest(*self.optimizer.population_basis(), self.optimizer.current_param(),
