@@ -22,6 +22,8 @@ import types
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, replace
 
+import numpy as np
+
 ACTIVATIONS = ("tanh", "relu", "sigmoid", "passthru", "softmax")
 # How the network's output becomes env.step's action (see Game.action_mode).
 ACTION_MODES = ("raw", "scale", "argmax")
@@ -107,6 +109,19 @@ class Game:
             inputs * outputs + outputs + (outputs if self.layer_is_noisy(index) else 0)
             for index, (inputs, outputs) in enumerate(self.layer_shapes)
         )
+
+    def starting_params(self, gain: float, rng) -> np.ndarray:
+        """Where a run's search starts: every hidden layer's weights drawn from N(0, gain^2 / its inputs) by rng (a
+        numpy Generator), the output layer, the biases and the noise log-stds at 0, so the first policy acts as the
+        zero vector does while its hidden units already respond to the input. gain 0: the zero vector, estool's."""
+        params = np.zeros(self.param_count)
+        pointer = 0
+        for index, (inputs, outputs) in enumerate(self.layer_shapes):
+            if gain and index < len(self.layer_shapes) - 1:
+                params[pointer:pointer + inputs * outputs] = rng.standard_normal(inputs * outputs) * (
+                    gain / math.sqrt(inputs))
+            pointer += inputs * outputs + outputs + (outputs if self.layer_is_noisy(index) else 0)
+        return params
 
     @property
     def env_kwargs_dict(self) -> dict[str, object]:

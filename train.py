@@ -62,7 +62,7 @@ OPTIMIZER_OPTION_SETTINGS = {"sigma_decay": "sigma_decay", "antithetic": "antith
                              "update_rule": "update_rule", "learning_rate": "learning_rate",
                              "learning_rate_decay": "learning_rate_decay", "learning_rate_limit": "learning_rate_limit",
                              "top_directions": "top_directions", "sigma_alpha": "sigma_alpha"}
-TRAIN_STREAM, EVAL_STREAM = 0, 1
+TRAIN_STREAM, EVAL_STREAM, START_STREAM = 0, 1, 2  # episode seeds of training and evaluations; --init_gain's draw
 JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
 # Short episodes travel several to a message (JobDispatcher.batch_size): rank 0 spends about MESSAGE_COST_S of CPU
 # on a job of one candidate and its result (bench/master.py), and batches so that this is at most MASTER_LOAD_TARGET
@@ -131,6 +131,10 @@ class Settings:
     sigma_init: float = dataclasses.field(default=0.1, metadata={"help": "initial search step size"})
     sigma_decay: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "per-generation sigma decay (openes, pepg, ga); optimizer default if unset"})
+    init_gain: float = dataclasses.field(default=0.0, metadata={
+        "help": "start the search with every hidden layer's weights at random, N(0, GAIN^2 / its inputs), drawn from "
+                "the run seed (as OpenAI's ES starts its networks), the output layer and biases at 0; 0: every "
+                "parameter at 0, as estool (a linear policy has no hidden layer, so nothing changes)"})
     weight_decay: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "L2 pull toward zero on the fitness; optimizer default if unset"})
     hidden: Optional[str] = dataclasses.field(default=None, metadata={
@@ -384,6 +388,7 @@ def recipe_flags(game_name):
 COUNT_LIMITS = {"num_worker": 100_000, "num_worker_trial": 100_000, "num_episode": 100_000, "eval_episodes": 100_000,
                 "eval_steps": 10**9, "generations": 10**9, "steps": 10**15}
 SIGMA_INIT_RANGE = (1e-8, 1e4)
+INIT_GAIN_MAX = 100.0  # weights of 100 / sqrt(inputs) already saturate every tanh unit
 LEARNING_RATE_RANGE = (1e-9, 1e3)
 WEIGHT_DECAY_MAX = 1e3
 SHAPING_LIMIT = 1e6  # --fall_penalty
@@ -472,6 +477,8 @@ def check_values(settings):
         raise UsageError("the population n x t must be at least 2: raise -n or -t")
     if not SIGMA_INIT_RANGE[0] <= settings.sigma_init <= SIGMA_INIT_RANGE[1]:
         raise UsageError("--sigma_init must be from %g to %g, got %s" % (*SIGMA_INIT_RANGE, settings.sigma_init))
+    if not 0 <= settings.init_gain <= INIT_GAIN_MAX:
+        raise UsageError("--init_gain must be from 0 to %g, got %s" % (INIT_GAIN_MAX, settings.init_gain))
     if not 0 < settings.top_directions <= 1:
         raise UsageError("--top_directions must be a share in (0, 1], got %s" % settings.top_directions)
     if settings.sigma_alpha is not None and not 0 <= settings.sigma_alpha <= 1:
@@ -745,8 +752,10 @@ def optimizer_options(settings):
 
 
 def new_evolution(settings, game):
+    start = game.starting_params(
+        settings.init_gain, np.random.default_rng(episode_job_seed(settings.seed_start, START_STREAM, 0, 0)))
     optimizer = es.make_optimizer(settings.optimizer, game.param_count, settings.popsize, sigma_init=settings.sigma_init,
-                                  seed=settings.seed_start, weight_decay=settings.weight_decay,
+                                  seed=settings.seed_start, weight_decay=settings.weight_decay, x0=start,
                                   **optimizer_options(settings))
     return Evolution(optimizer, game.input_size if settings.obs_norm else None)
 

@@ -238,6 +238,8 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["cartpole_swingup", "-o", "openes", "--top_directions", "0.5"], "does not apply to -o openes; it applies to -o pepg"),
     (["cartpole_swingup", "-o", "pepg", "--sigma_alpha", "-0.1"], "--sigma_alpha must be from 0 to 1"),
     (["cartpole_swingup", "-o", "cma", "--sigma_alpha", "0"], "does not apply to -o cma; it applies to -o pepg, -o ses"),
+    (["cartpole_swingup", "--init_gain", "-0.5"], "--init_gain must be from 0 to 100"),
+    (["cartpole_swingup", "--init_gain", "nan"], "--init_gain must be from 0 to 100"),
     (["cartpole_swingup", "--activation", "swish"], "invalid choice"),
     (["cartpole_swingup", "--progress_weight", "3"], "is not one of pybullet's walkers"),
     (["bullet_hopper", "--train_max_steps", "0"], "--train_max_steps must be at least 1"),
@@ -328,6 +330,51 @@ def test_top_directions_and_a_fixed_sigma_keep_one_history_for_every_layout_and_
     assert [row[sigma] for row in load(tmp_path / "every_pair", HOPPER_RUN, ".hist.json")["rows"]][-1] != 0.04
     assert load(tmp_path / "straight", HOPPER_RUN, ".json")["params"] == \
         load(tmp_path / "resumed", HOPPER_RUN, ".json")["params"]
+
+
+def test_a_random_start_draws_the_hidden_weights_only_and_from_the_run_seed_alone():
+    game = config.with_network(config.get_game(HOPPER), (8, 4))
+    assert not game.starting_params(0.0, np.random.default_rng(0)).any()  # estool's zero start
+    start = game.starting_params(2.0, np.random.default_rng(5))
+    assert np.array_equal(start, game.starting_params(2.0, np.random.default_rng(5)))
+    policy = model.make_model(game)
+    policy.set_model_params(start)
+    (first, first_bias, _, _), (second, second_bias, _, _), (last, last_bias, _, _) = policy.layers
+    assert first.shape == (16, 8) and second.shape == (8, 4)
+    assert first.all() and second.all() and not (first_bias.any() or second_bias.any() or last.any() or last_bias.any())
+    assert abs(first.std() * np.sqrt(16) / 2.0 - 1) < 0.25 and abs(second.std() * np.sqrt(8) / 2.0 - 1) < 0.5
+    # The first policy acts as the zero vector does; a linear policy has nothing to draw.
+    assert not policy.forward(np.ones((3, 15)), 0).any()
+    assert not config.with_network(config.get_game(HOPPER), ()).starting_params(1.0, np.random.default_rng(5)).any()
+    # estool's hopper network (75, 15) evolves its output noise: that log-std starts at 0 with the output layer.
+    estool = config.get_game(HOPPER)
+    assert estool.layer_is_noisy(2) and estool.param_count == 16 * 75 + 75 + 75 * 15 + 15 + 15 * 3 + 3 + 3
+    drawn = estool.starting_params(1.0, np.random.default_rng(1))
+    assert np.count_nonzero(drawn) == 16 * 75 + 75 * 15 and not drawn[16 * 75:16 * 75 + 75].any()
+
+
+def test_a_random_start_keeps_one_history_for_every_layout_and_across_a_resume(tmp_path):
+    """--hidden 4 --init_gain 1 over real MPI ranks: straight, and stopped at generation 2 then resumed on another
+    layout under mpiexec, equal; started at zero, the same network plays another history; another run seed draws
+    another start."""
+    hidden = HOPPER_QUICK + ["--hidden", "4", "--init_gain", "1"]
+    name = "bullet_hopper-h4.pepg.1.8"
+    run_train(hidden + ["-n", "2", "-t", "4", "--generations", "3"], tmp_path / "straight")
+    run_train(hidden + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
+    run_train(hidden + ["-n", "4", "-t", "2", "--generations", "3", "--resume"], tmp_path / "resumed", (MPIEXEC, "-n", "3"))
+    run_train(HOPPER_QUICK + ["--hidden", "4", "-n", "2", "-t", "4", "--generations", "3"], tmp_path / "zero")
+    straight = hopper_history(tmp_path / "straight", name)
+    assert straight == hopper_history(tmp_path / "resumed", name) and len(straight) == 3
+    assert straight != hopper_history(tmp_path / "zero", name)
+    params = load(tmp_path / "straight", name, ".json")["params"]
+    assert params == load(tmp_path / "resumed", name, ".json")["params"]
+    assert np.count_nonzero(params[:16 * 4]) == 16 * 4  # the first layer's weights: drawn, then moved
+    settings = train.parse_settings(hidden + ["-n", "2", "-t", "4", "-s", "1"])
+    other_seed = train.new_evolution(settings, train.game_of(settings)).optimizer.current_param()
+    settings = train.parse_settings(hidden + ["-n", "2", "-t", "4"])
+    this_seed = train.new_evolution(settings, train.game_of(settings)).optimizer.current_param()
+    assert np.count_nonzero(this_seed) == np.count_nonzero(other_seed) == 16 * 4  # the output layer starts at 0
+    assert not np.array_equal(this_seed, other_seed)
 
 
 def test_steps_budget_stops_the_run_and_a_resume_counts_the_steps_it_has(tmp_path):
