@@ -148,7 +148,7 @@ def _estool_games() -> tuple[Game, ...]:
     estool's robo_reacher network on the pybullet reacher, whose spaces are the same (9 in, 2 out).
     Observation and action sizes of every env here match estool's table.
     """
-    fff, fft, ttt = (False, False, False), (False, False, True), (True, True, True)
+    fft, ttt = (False, False, True), (True, True, True)  # which layers evolve their noise (estool's names)
     return (
         Game("cartpole_swingup", "CartPoleSwingUp-v0", 5, 1, (10, 0), "tanh", max_steps=1000,
              description="swing a pole up from hanging and balance it on a cart (custom env)"),
