@@ -103,24 +103,27 @@ class Game:
         return index < len(self.output_noise) and bool(self.output_noise[index])
 
     @property
-    def param_count(self) -> int:
-        """Length of the flat parameter vector: per layer weights, biases, then noise log-stds."""
-        return sum(
+    def layer_param_counts(self) -> tuple[int, ...]:
+        """How many numbers each layer takes in the flat parameter vector: its weights, biases, then noise log-stds."""
+        return tuple(
             inputs * outputs + outputs + (outputs if self.layer_is_noisy(index) else 0)
             for index, (inputs, outputs) in enumerate(self.layer_shapes)
         )
+
+    @property
+    def param_count(self) -> int:
+        """Length of the flat parameter vector."""
+        return sum(self.layer_param_counts)
 
     def starting_params(self, gain: float, rng) -> np.ndarray:
         """Where a run's search starts: every hidden layer's weights drawn from N(0, gain^2 / its inputs) by rng (a
         numpy Generator), the output layer, the biases and the noise log-stds at 0, so the first policy acts as the
         zero vector does while its hidden units already respond to the input. gain 0: the zero vector, estool's."""
         params = np.zeros(self.param_count)
-        pointer = 0
-        for index, (inputs, outputs) in enumerate(self.layer_shapes):
-            if gain and index < len(self.layer_shapes) - 1:
-                params[pointer:pointer + inputs * outputs] = rng.standard_normal(inputs * outputs) * (
-                    gain / math.sqrt(inputs))
-            pointer += inputs * outputs + outputs + (outputs if self.layer_is_noisy(index) else 0)
+        if gain:
+            layer_starts = np.cumsum((0,) + self.layer_param_counts)
+            for (inputs, outputs), start in zip(self.layer_shapes[:-1], layer_starts):
+                params[start:start + inputs * outputs] = rng.standard_normal(inputs * outputs) * (gain / math.sqrt(inputs))
         return params
 
     @property
