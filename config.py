@@ -22,8 +22,6 @@ import types
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, replace
 
-import numpy as np
-
 ACTIVATIONS = ("tanh", "relu", "sigmoid", "passthru", "softmax")
 # How the network's output becomes env.step's action (see Game.action_mode).
 ACTION_MODES = ("raw", "scale", "argmax")
@@ -115,10 +113,13 @@ class Game:
         """Length of the flat parameter vector."""
         return sum(self.layer_param_counts)
 
-    def starting_params(self, gain: float, rng) -> np.ndarray:
-        """Where a run's search starts: every hidden layer's weights drawn from N(0, gain^2 / its inputs) by rng (a
-        numpy Generator), the output layer, the biases and the noise log-stds at 0, so the first policy acts as the
-        zero vector does while its hidden units already respond to the input. gain 0: the zero vector, estool's."""
+    def starting_params(self, gain: float, rng):
+        """The numpy vector where a run's search starts: every hidden layer's weights drawn from N(0, gain^2 / its
+        inputs) by rng (a numpy Generator), the output layer, the biases and the noise log-stds at 0, so the first
+        policy acts as the zero vector does while its hidden units already respond to the input. gain 0: the zero
+        vector, estool's."""
+        import numpy as np  # as game_from_env_id does: listing the games (python config.py) needs no numpy
+
         params = np.zeros(self.param_count)
         if gain:
             layer_starts = np.cumsum((0,) + self.layer_param_counts)
