@@ -124,7 +124,8 @@ class Game:
         if gain:
             layer_starts = np.cumsum((0,) + self.layer_param_counts)
             for (inputs, outputs), start in zip(self.layer_shapes[:-1], layer_starts):
-                params[start:start + inputs * outputs] = rng.standard_normal(inputs * outputs) * (gain / math.sqrt(inputs))
+                weights = rng.standard_normal(inputs * outputs)
+                params[start:start + inputs * outputs] = weights * (gain / math.sqrt(inputs))
         return params
 
     @property
