@@ -15,6 +15,11 @@ import sys
 # generous for any real file, and it bounds what a wrong path (a disk image, /dev/zero) can cost.
 MAX_JSON_BYTES = 64 * 1024 * 1024
 _READ_CHUNK_BYTES = 1024 * 1024
+# What an error quotes of a value (a path, a name, a number) and the longest error line: enough to recognise
+# what was refused, never a flood (an argument can be 128 kB, a damaged file's value any size).
+QUOTE_LIMIT = 200
+PATH_LIMIT = 1024
+LINE_LIMIT = 4096
 
 
 def _one_line_error_parser():
@@ -24,7 +29,8 @@ def _one_line_error_parser():
         """argparse, but a mistake is one line that points at --help instead of the whole usage; exit status 2."""
 
         def error(self, message):
-            self.exit(2, "error: %s (see python %s --help)\n" % (message, self.prog))
+            # argparse quotes a refused value whole (`invalid int value: '999...'`): the line is bounded here.
+            self.exit(2, "error: %s (see python %s --help)\n" % (shortened(message, LINE_LIMIT), self.prog))
 
         def parse_known_args(self, args=None, namespace=None):
             parsed, extras = super().parse_known_args(args, namespace)
@@ -52,31 +58,59 @@ class InputFileError(ValueError):
 
 
 def shown(path):
-    """`path` as an error message shows it: as given, or quoted when it holds a line break or other control."""
+    """`path` as an error message shows it: as given, or quoted when it holds a line break or other control;
+    one longer than PATH_LIMIT characters (no real path is) cut, as shortened() cuts it."""
     text = os.fsdecode(path)
-    return repr(text) if any(not character.isprintable() for character in text) else text
+    if any(not character.isprintable() for character in text):
+        return quoted(text, PATH_LIMIT)
+    return shortened(text, PATH_LIMIT)
+
+
+def shortened(text, limit=LINE_LIMIT):
+    """`text` if it has at most `limit` characters, else its first `limit` and how long it was."""
+    return text if len(text) <= limit else "%s... (%d characters in all)" % (text[:limit], len(text))
+
+
+def quoted(value, limit=QUOTE_LIMIT):
+    """repr(value) in at most about `limit` characters, for an error that quotes what it refused: a longer
+    string, list or number is cut (its repr is never built whole: a damaged file's may be gigabytes)."""
+    if isinstance(value, (str, bytes)):
+        text = repr(value[:limit])
+        return text if len(value) <= limit and len(text) <= limit else "%s... (%d characters in all)" % (
+            text[:limit], len(value))
+    import reprlib
+
+    short = reprlib.Repr()
+    short.maxstring = short.maxother = short.maxlong = limit
+    try:
+        text = short.repr(value)
+    except ValueError:  # an integer past sys.get_int_max_str_digits(), which not even repr() shows
+        return "an integer of more than %d digits" % sys.get_int_max_str_digits()
+    return shortened(text, limit)
 
 
 def _limit_text(limit):
     return "%d MiB" % (limit // 2**20) if limit % 2**20 == 0 else "%d-byte" % limit
 
 
-def _kind_of(mode):
+def kind_of(mode):
+    """What a file of `mode` (an st_mode) is, for a message that refuses it: "a FIFO (named pipe)" and so on."""
     for test, kind in ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a directory")):
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a directory"),
+                       (stat.S_ISLNK, "a symbolic link"), (stat.S_ISREG, "a regular file")):
         if test(mode):
             return kind
     return "not a regular file"
 
 
-def _check_regular(path, mode, size, what, limit):
+def _check_regular(path, mode, size, advice, limit):
     if stat.S_ISDIR(mode):
-        raise InputFileError("%s is a directory; give the path of %s" % (shown(path), what))
+        raise InputFileError("%s is a directory; %s" % (shown(path), advice))
     if not stat.S_ISREG(mode):
-        raise InputFileError("%s is %s, not a regular file; give the path of %s" % (shown(path), _kind_of(mode), what))
+        raise InputFileError("%s is %s, not a regular file; %s" % (shown(path), kind_of(mode), advice))
     if size > limit:
-        raise InputFileError("%s is %d bytes, over the %s limit of a file read here; give the path of %s"
-                             % (shown(path), size, _limit_text(limit), what))
+        raise InputFileError("%s is %d bytes, over the %s limit of a file read here; %s"
+                             % (shown(path), size, _limit_text(limit), advice))
 
 
 def read_json_file(path, what, limit=MAX_JSON_BYTES):
@@ -88,33 +122,34 @@ def read_json_file(path, what, limit=MAX_JSON_BYTES):
     return _decode_json(path, read_regular_file(path, what, limit), what)
 
 
-def read_regular_file(path, what, limit):
-    """The bytes of the regular file `path`, at most `limit` of them; InputFileError in one line otherwise.
+def read_regular_file(path, what, limit, advice=None):
+    """The bytes of the regular file `path`, at most `limit` of them; InputFileError in one line otherwise,
+    ending in `advice` (by default: give the path of `what`).
 
     The path is looked at before it is opened, so a FIFO, a device or a directory is refused
     without blocking, and a file over `limit` bytes without reading it; the open does not block
     either (a FIFO swapped in after the look), and at most `limit` bytes are read whatever the file
     claims.
     """
+    advice = advice or "give the path of " + what
     try:
         info = os.stat(path)
     except FileNotFoundError:
-        raise InputFileError("%s: no such file; give the path of %s" % (shown(path), what)) from None
+        raise InputFileError("%s: no such file; %s" % (shown(path), advice)) from None
     except NotADirectoryError:
-        raise InputFileError("%s: a part of the path is a file, not a directory; give the path of %s"
-                             % (shown(path), what)) from None
+        raise InputFileError("%s: a part of the path is a file, not a directory; %s" % (shown(path), advice)) from None
     except (OSError, ValueError) as error:  # ValueError: a NUL byte in the path
-        raise InputFileError("cannot read %s (%s); give the path of %s"
-                             % (shown(path), getattr(error, "strerror", None) or error, what)) from None
-    _check_regular(path, info.st_mode, info.st_size, what, limit)
+        raise InputFileError("cannot read %s (%s); %s"
+                             % (shown(path), getattr(error, "strerror", None) or error, advice)) from None
+    _check_regular(path, info.st_mode, info.st_size, advice, limit)
     try:
         handle = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | getattr(os, "O_CLOEXEC", 0))
     except OSError as error:
         reason = "a FIFO with no writer" if error.errno == errno.ENXIO else error.strerror
-        raise InputFileError("cannot read %s (%s); give the path of %s" % (shown(path), reason, what)) from None
+        raise InputFileError("cannot read %s (%s); %s" % (shown(path), reason, advice)) from None
     try:
         opened = os.fstat(handle)
-        _check_regular(path, opened.st_mode, opened.st_size, what, limit)  # replaced since the look above
+        _check_regular(path, opened.st_mode, opened.st_size, advice, limit)  # replaced since the look above
         chunks, total = [], 0
         while total <= limit:
             chunk = os.read(handle, min(_READ_CHUNK_BYTES, limit + 1 - total))
@@ -123,12 +158,12 @@ def read_regular_file(path, what, limit):
             chunks.append(chunk)
             total += len(chunk)
     except OSError as error:
-        raise InputFileError("cannot read %s (%s); give the path of %s" % (shown(path), error.strerror, what)) from None
+        raise InputFileError("cannot read %s (%s); %s" % (shown(path), error.strerror, advice)) from None
     finally:
         os.close(handle)
     if total > limit:
-        raise InputFileError("%s grew past the %s limit of a file read here while it was read; give the "
-                             "path of %s" % (shown(path), _limit_text(limit), what))
+        raise InputFileError("%s grew past the %s limit of a file read here while it was read; %s"
+                             % (shown(path), _limit_text(limit), advice))
     return b"".join(chunks)
 
 

@@ -22,6 +22,8 @@ import types
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, replace
 
+import cli
+
 ACTIVATIONS = ("tanh", "relu", "sigmoid", "passthru", "softmax")
 # How the network's output becomes env.step's action (see Game.action_mode).
 ACTION_MODES = ("raw", "scale", "argmax")
@@ -317,8 +319,9 @@ def get_game(name: str) -> Game:
         try:
             importlib.import_module(module_name)
         except Exception as error:  # not importable, or it failed as it loaded
-            raise UnknownGameError(f"cannot import {module_name!r} for {name!r} ({type(error).__name__}: "
-                                   f"{error}): check the module is on PYTHONPATH and imports cleanly") from None
+            raise UnknownGameError(f"cannot import {cli.quoted(module_name)} for {cli.quoted(name)} "
+                                   f"({type(error).__name__}: {cli.shortened(str(error), cli.QUOTE_LIMIT)}): check "
+                                   f"the module is on PYTHONPATH and imports cleanly") from None
         if env_name in gymnasium.registry:
             return replace(game_from_env_id(env_name), name=name)
     if name in gymnasium.registry:
@@ -333,7 +336,7 @@ def unknown_game_message(name: str) -> str:
     close = difflib.get_close_matches(name.lower(), list(by_lower), n=5, cutoff=0.6)
     hint = f"did you mean {', '.join(by_lower[match] for match in close)}? " if close else ""
     return (
-        f"unknown game {name!r}: {hint}give a game name (`python config.py` lists them) "
+        f"unknown game {cli.quoted(name)}: {hint}give a game name (`python config.py` lists them) "
         f"or a registered gymnasium id such as Pendulum-v1"
     )
 
@@ -418,7 +421,7 @@ def game_with_network(game: Game, network) -> Game:
                                              < 1_000_000 for size in hidden)):
         raise ValueError("its network's \"hidden\" is not a list of layer sizes")
     if activation not in ACTIVATIONS:
-        raise ValueError(f"its network's activation {activation!r} is not one of {', '.join(ACTIVATIONS)}")
+        raise ValueError(f"its network's activation {cli.quoted(activation)} is not one of {', '.join(ACTIVATIONS)}")
     if not (isinstance(noise, list) and all(isinstance(flag, bool) for flag in noise)):
         raise ValueError("its network's \"output_noise\" is not a list of true/false")
     if not (isinstance(noise_bias, (int, float)) and not isinstance(noise_bias, bool) and math.isfinite(noise_bias)):

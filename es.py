@@ -16,9 +16,11 @@ Every optimizer MAXIMISES fitness and is used the same way::
 Common surface: ``num_params``, ``popsize``, ``generation``, ``ask()``, ``tell(fitness)``,
 ``result()``, ``current_param()`` (the distribution mean; the best elite for the GA),
 ``best_param()``, ``set_mu(params)``, ``rms_stdev()``, ``candidate(j)``, ``population_basis()``, ``generation_seed``,
-``get_state()`` / ``set_state(state)`` and the module function ``restore(state)``.
-Optimizers are also plain picklable objects: ``pickle.loads(pickle.dumps(solver))``
-continues bit-identically.
+``get_state()`` / ``set_state(state)``.
+``get_state()`` is the optimizer's whole state as plain data (numbers, arrays, lists: no class,
+function or string of its own); ``set_state`` takes it into an optimizer built with the same
+arguments, which then continues bit-identically (pycma's inside CMAES included). So a state read
+from a file can change numbers, never code, and the options stay the constructor's.
 
 Determinism (for replicas on MPI ranks): all randomness comes from one private
 ``numpy.random.Generator`` per optimizer, seeded by ``seed``; the global numpy state is
@@ -49,6 +51,8 @@ import warnings
 
 import numpy as np
 
+import plain_state
+
 # Full covariance costs O(n^2) memory and about 0.25 s per generation at n=1000, popsize 256
 # on this machine (0.9 s at n=2000); above this size CMAES defaults to a diagonal covariance.
 CMA_FULL_COVARIANCE_MAX_PARAMS = 1000
@@ -56,7 +60,7 @@ CMA_FULL_COVARIANCE_MAX_PARAMS = 1000
 # Lower bound for PEPG's per-parameter sigma, so its log-likelihood terms stay finite.
 SIGMA_FLOOR = 1e-12
 
-STATE_FORMAT_VERSION = 1
+STATE_FORMAT_VERSION = 2  # 1 was a deep copy of the attributes, for pickling
 
 
 # ---------------------------------------------------------------- shared pieces
@@ -405,18 +409,23 @@ class EvolutionStrategy:
     # -- state
 
     def get_state(self):
-        """A picklable snapshot of the complete state (a deep copy)."""
+        """The complete state as plain data (plain_state's tree: numbers and copies of arrays)."""
         return {"optimizer": type(self).__name__, "format": STATE_FORMAT_VERSION,
-                "attributes": copy.deepcopy(vars(self))}
+                "state": plain_state.capture(self, self._settings_objects())}
 
     def set_state(self, state):
-        """Replace this optimizer's state by a ``get_state()`` snapshot of the same class."""
-        if state.get("format") != STATE_FORMAT_VERSION:
-            raise ValueError(f"unsupported optimizer state format {state.get('format')!r}")
+        """Take a ``get_state()`` of an optimizer of this class built with the same arguments; ValueError
+        (plain_state.StateMismatch) if it is not one. What it does not hold stays this optimizer's."""
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT_VERSION:
+            raise plain_state.StateMismatch("unsupported optimizer state format %r" % (
+                state.get("format") if isinstance(state, dict) else None,))
         if state.get("optimizer") != type(self).__name__:
-            raise ValueError(f"state is for {state.get('optimizer')}, not {type(self).__name__}")
-        vars(self).clear()
-        vars(self).update(copy.deepcopy(state["attributes"]))
+            raise plain_state.StateMismatch("the state is for %r, not for a %s" % (state.get('optimizer'), type(self).__name__))
+        plain_state.graft(self, state.get("state"), self._settings_objects())
+
+    def _settings_objects(self):
+        """What the constructor's arguments made and a state never replaces (CMAES: pycma's options)."""
+        return ()
 
     # -- helpers for subclasses
 
@@ -515,6 +524,20 @@ class CMAES(EvolutionStrategy):
         options.update(cma_options or {})
         self._es = cma.CMAEvolutionStrategy(_initial_mean(x0, self.num_params),
                                             self.sigma_init, options)
+
+    def _settings_objects(self):
+        # pycma's options (paths, strings it evaluates, callables), its input arguments, its logger (file
+        # names) and its wall clock: made from the settings, or no part of the search.
+        es = self._es
+        return tuple(part for part in (es.opts, getattr(es, "inopts", None), getattr(es, "inputargs", None),
+                                       getattr(es, "logger", None), getattr(es, "timer", None)) if part is not None)
+
+    def set_state(self, state):
+        super().set_state(state)
+        if not hasattr(self._es, "timer"):  # pycma makes it at its first ask; a resumed one needs its own
+            import cma.utilities.utils
+
+            self._es.timer = cma.utilities.utils.ElapsedWCTime()
 
     def ask(self):
         """Sample popsize rows through pycma (read-only array)."""
@@ -933,16 +956,6 @@ OPTIMIZERS = {spec.name: spec for spec in (
 )}
 
 OPTIMIZER_NAMES = tuple(OPTIMIZERS)
-
-
-def restore(state):
-    """Build an optimizer from a ``get_state()`` snapshot, without calling its constructor."""
-    for optimizer_class in OPTIMIZER_CLASSES:
-        if optimizer_class.__name__ == state.get("optimizer"):
-            optimizer = optimizer_class.__new__(optimizer_class)
-            optimizer.set_state(state)
-            return optimizer
-    raise ValueError(f"unknown optimizer in state: {state.get('optimizer')!r}")
 
 
 def make_optimizer(name, num_params, popsize, sigma_init=0.10, seed=None, weight_decay=None,

@@ -148,6 +148,19 @@ class ObservationStats:
         self.total += other.total
         self.total_squares += other.total_squares
 
+    def state(self) -> dict:
+        return {"count": self.count, "total": self.total.copy(), "total_squares": self.total_squares.copy()}
+
+    def set_state(self, state: dict) -> None:
+        """Take a state() of statistics of this size; ValueError if it is not one."""
+        count, total, squares = (state.get(key) for key in ("count", "total", "total_squares")) \
+            if isinstance(state, dict) else (None, None, None)
+        if not (isinstance(count, int) and not isinstance(count, bool) and count >= 0 and all(
+                isinstance(array, np.ndarray) and array.shape == self.total.shape and array.dtype.kind == "f"
+                for array in (total, squares))):
+            raise ValueError("its observation statistics are not %d counts and sums" % self.total.size)
+        self.count, self.total, self.total_squares = count, total.astype(np.float64), squares.astype(np.float64)
+
     def normalization(self) -> ObservationNormalization | None:
         """The normalization these statistics call for; None before any observation."""
         if self.count == 0:
@@ -712,11 +725,12 @@ def _parse_args(argv):
 
 def _validate(args) -> None:
     if not 1 <= args.episodes <= MAX_EPISODES:
-        raise UsageError(f"--episodes must be from 1 to {MAX_EPISODES:,}, got {args.episodes}")
+        raise UsageError(f"--episodes must be from 1 to {MAX_EPISODES:,}, got {cli.quoted(args.episodes)}")
     if not 0 <= args.seed <= MAX_SEED:
-        raise UsageError(f"--seed must be from 0 to 2**64-1, got {args.seed}")
+        raise UsageError(f"--seed must be from 0 to 2**64-1, got {cli.quoted(args.seed)}")
     if args.max_steps != -1 and not 1 <= args.max_steps <= MAX_STEPS:
-        raise UsageError(f"--max_steps must be a number of steps from 1 to {MAX_STEPS:,}, got {args.max_steps}")
+        raise UsageError(f"--max_steps must be a number of steps from 1 to {MAX_STEPS:,}, got "
+                         f"{cli.quoted(args.max_steps)}")
     if args.record is not None:
         extension = os.path.splitext(args.record)[1].lower()
         if extension not in RECORD_EXTENSIONS:
@@ -755,11 +769,12 @@ def main(argv=None) -> int:
         game = get_game(args.game)
         loaded = load_param_file(args.file, game)
     except (UsageError, UnknownGameError, ParamFileError) as error:
-        print(f"error: {error}", file=sys.stderr)
+        print(f"error: {cli.shortened(str(error))}", file=sys.stderr)  # bounded, whatever a message quoted
         return 2
     written_for = trained_game_name(loaded.info)
     if written_for not in (None, game.name):
-        print(f"note: {args.file} was trained on {written_for!r}, replayed here on {game.name!r}", file=sys.stderr)
+        print(f"note: {cli.shown(args.file)} was trained on {cli.quoted(written_for)}, replayed here on "
+              f"{cli.quoted(game.name)}", file=sys.stderr)
 
     with np.errstate(all="ignore"):  # exp() of a huge log-std: an infinite noise, caught as actions below
         model = loaded.policy()

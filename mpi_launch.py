@@ -106,6 +106,22 @@ def _stop_while_starting(_signum, _frame):
 # Set by the launcher in its ranks' environment: each rank starts a watcher (watch_this_rank), whose notes
 # only the launcher reads. Under a plain mpirun nobody would read them: no watcher is started.
 WATCH_VARIABLE = "TRAIN_WATCH_RANKS"
+# Set by the launcher in its ranks' environment to 1 when its stdout is a terminal: theirs is a pipe through mpiexec.
+TERMINAL_VARIABLE = "TRAIN_STDOUT_IS_A_TERMINAL"
+
+
+def stdout_is_a_terminal():
+    """True when what this rank prints reaches a terminal (through the launcher, which says so), not a file."""
+    return os.environ.get(TERMINAL_VARIABLE) == "1" or _is_a_terminal(sys.stdout)
+
+
+def _is_a_terminal(stream):
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):  # None, or closed
+        return False
+
+
 # What a rank started by the launcher prints once its stop signals are in place; the launcher reads it in mpiexec's
 # output, and shows none of it.
 RANK_TAKES_STOPS_NOTE = "note: rank {rank} takes stop signals\n"
@@ -404,6 +420,12 @@ class LaunchOutcome:
     error_first: bool = False  # a rank's `error: ` line came before any watcher's: the job ended on purpose
     left_over: int = 0  # processes of the job still running after mpiexec ended, which the launcher ended
     stop_said: bool = False  # a rank printed a `stopped: ` line (the master, or rank 0 while starting)
+    mpi_ending_seen: bool = False  # a block of the MPI library's own account of the job's end came (and was hidden)
+
+    def ending_said(self):
+        """True once a rank, a watcher or the MPI library has said the job ends: the MPI's chatter about it is
+        not shown from then on (see _MpiChatter), the one line of the rank or the launcher says it."""
+        return bool(self.errors or self.stop_said or self.gone or self.mpi_ending_seen)
 
     def died(self):
         """`rank R on host H died (killed, signal 9)...` for the rank a watcher saw go first (by the watchers'
@@ -419,12 +441,62 @@ class LaunchOutcome:
 _HYDRA_EXIT = re.compile(r"(?:YOUR APPLICATION TERMINATED WITH THE EXIT STRING: (?P<string>.+)|=\s+EXIT CODE: (?P<code>-?[0-9]+))")
 
 
+# The MPI library's own account of a job that ends, once a rank has said why in one line: MPICH's `Abort(1) on node 0
+# (rank 0 ...): application called MPI_Abort(...)`, Hydra's `[proxy:0:0@host] ...` and EXIT STRING lines, Open MPI's
+# `[host:pid] ...` and `prterun has exited due to ...` lines; and blank lines, which only frame them then.
+_MPI_ENDING_LINE = re.compile(
+    r"\s*$|\s*(?:Abort\(-?[0-9]+\) on node |\[[^\]\s]+[:@][^\]\s]+\] |(?:prterun|mpirun|mpiexec|orterun)\b.*\b(?:has "
+    r"exited|noticed)|YOUR APPLICATION TERMINATED WITH|This typically refers to a problem with your application|Please "
+    r"see the FAQ page)|.*\bMPI_(?:ABORT|Abort)\b")
+# A rule of dashes or equal signs: Hydra's BAD TERMINATION and Open MPI's MPI_ABORT notices are blocks between two.
+_RULE_LINE = re.compile(r"\s*(?:-{20,}|={20,})\s*")
+# What makes a block between rules the MPI's account of the job's end, whatever was said before it.
+_MPI_ENDING_MARK = re.compile(r"MPI_ABORT|MPI_Abort|BAD TERMINATION|has exited due to|EXIT CODE|EXIT STRING|"
+                              r"noticed that process|(?:mpirun|prterun|mpiexec) (?:detected|noticed)")
+
+
+class _MpiChatter:
+    """What of one output stream of mpiexec is shown, as far as the MPI library's account of the job's end goes:
+    its lines (_MPI_ENDING_LINE) are dropped once `outcome.ending_said()`; a block between rules is held until its
+    closing rule, then dropped if it reads as that account (_MPI_ENDING_MARK, which counts as the ending said) or
+    the ending was said by then. Nothing of any MPI's text is needed for the job's own lines to show: before the
+    ending is said, only a block that names an abort or a bad termination is held back."""
+
+    BLOCK_MAX_LINES = 60  # a rule that opens no block holds back no more than this
+
+    def __init__(self, outcome):
+        self.outcome = outcome
+        self.block = None  # the lines of an open block, its first rule included
+
+    def take(self, line):
+        """The lines to show now (bytes, each without its newline): `line`, or none, or a block it closed."""
+        text = line.decode(errors="replace")
+        if self.block is not None:
+            self.block.append(line)
+            if _RULE_LINE.fullmatch(text) or len(self.block) > self.BLOCK_MAX_LINES:
+                return self.rest()
+            return []
+        if _RULE_LINE.fullmatch(text):
+            self.block = [line]
+            return []
+        return [] if self.outcome.ending_said() and _MPI_ENDING_LINE.match(text) else [line]
+
+    def rest(self):
+        """The held block, judged as it stands (at its closing rule, or when the stream ends)."""
+        block, self.block = self.block or [], None
+        if any(_MPI_ENDING_MARK.search(line.decode(errors="replace")) for line in block):
+            self.outcome.mpi_ending_seen = True
+            return []
+        return [] if self.outcome.ending_said() else block
+
+
 class _OutputReader:
     """Forwards one of mpiexec's output pipes to ours as it comes, line by line, and hands each line to
-    `on_line`; the lines for which it returns True (the watchers' notes, read here) are not forwarded."""
+    `on_line`; the lines for which it returns True (the watchers' notes, read here) are not forwarded, nor
+    the MPI library's account of the job's end that `chatter` (an _MpiChatter) drops."""
 
-    def __init__(self, pipe, destination, on_line):
-        self.pipe, self.destination, self.on_line = pipe, destination, on_line
+    def __init__(self, pipe, destination, on_line, chatter):
+        self.pipe, self.destination, self.on_line, self.chatter = pipe, destination, on_line, chatter
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
@@ -446,12 +518,18 @@ class _OutputReader:
                 break
             pending += chunk
             *lines, pending = pending.split(b"\n")
-            kept = [line for line in lines if not self.on_line(line.decode(errors="replace"))]
+            kept = [shown for line in lines for shown in self._shown(line)]
             if kept:
                 self._forward(b"".join(line + b"\n" for line in kept))
-        if pending and not self.on_line(pending.decode(errors="replace")):
-            self._forward(pending)
+        kept = (self._shown(pending) if pending else []) + self.chatter.rest()  # a block left open ends here
+        if kept:
+            text = b"".join(line + b"\n" for line in kept)
+            self._forward(text[:-1] if pending and kept[-1] is pending else text)  # the last line as it came, unended
         self.pipe.close()
+
+    def _shown(self, line):
+        """What of `line` (and of a block it closes) is forwarded."""
+        return [] if self.on_line(line.decode(errors="replace")) else self.chatter.take(line)
 
 
 def _set_child_subreaper():
@@ -551,7 +629,8 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
     The child runs in its own session so a terminal's Ctrl-C reaches mpiexec once, through
     us; mpiexec forwards SIGINT and SIGTERM to every rank, where the master saves and stops.
     Its output passes through us unchanged but for the rank watchers' notes, which `outcome` holds
-    (see watch_this_rank). When it has ended, whatever it started and left
+    (see watch_this_rank), and the MPI library's account of the job's end, which the one line of a rank or of
+    the launcher says instead (_MpiChatter). When it has ended, whatever it started and left
     running here (an ssh client to a host that cannot be reached) is ended too.
     """
     outcome = LaunchOutcome() if outcome is None else outcome
@@ -597,13 +676,14 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
     # Installed before mpiexec starts: a stop signal from here on is held until the ranks take it, never lost.
     previous = {signum: signal.signal(signum, stops.receive) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
+        told = {WATCH_VARIABLE: "1", TERMINAL_VARIABLE: "1" if _is_a_terminal(sys.stdout) else "0"}
         # stdin: mpiexec would hand ours to rank 0, swallowing what a calling shell loop reads next.
-        child = subprocess.Popen(argv, env=dict(rank_environment(), **{WATCH_VARIABLE: "1"}), start_new_session=True,
+        child = subprocess.Popen(argv, env=dict(rank_environment(), **told), start_new_session=True,
                                  stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                  preexec_fn=_terminate_with_parent)
         stops.start(child)
-        readers = [_OutputReader(child.stdout, getattr(sys.stdout, "buffer", sys.stdout), on_line),
-                   _OutputReader(child.stderr, getattr(sys.stderr, "buffer", sys.stderr), on_line)]
+        readers = [_OutputReader(child.stdout, getattr(sys.stdout, "buffer", sys.stdout), on_line, _MpiChatter(outcome)),
+                   _OutputReader(child.stderr, getattr(sys.stderr, "buffer", sys.stderr), on_line, _MpiChatter(outcome))]
         while True:
             try:
                 outcome.status = child.wait()

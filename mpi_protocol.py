@@ -120,9 +120,9 @@ def wait_for(look, between_looks=None, pace=None):
 
 @dataclass
 class Start:
-    """Master to worker, once: the run's settings and the replicated state to begin from."""
+    """Master to worker, once: the run's settings and the replicated state to begin from (Evolution.state())."""
     settings: Any
-    evolution: Any
+    evolution_state: dict
 
 
 @dataclass
@@ -133,9 +133,9 @@ class ResyncRequest:
 
 @dataclass
 class Resync:
-    """Master to worker: the pickled replicated state at the start of `generation`."""
+    """Master to worker: the replicated state at the start of `generation` (Evolution.state())."""
     generation: int
-    evolution_pickle: bytes
+    evolution_state: dict
 
 
 @dataclass
@@ -207,8 +207,10 @@ class Ready:
 
 @dataclass
 class Failure:
-    """Worker to master: I failed and will do nothing more; `text` says where, in one line."""
+    """Worker to master: I failed and will do nothing more; `text` says where, in one line, `details` how (the
+    traceback, which the master puts in its output, not on stderr, where that line stands alone)."""
     text: str
+    details: str = ""
 
 
 @dataclass

@@ -40,6 +40,8 @@ MAX_PLOTTED_MAGNITUDE = 1e300
 RUN_FILE_SUFFIXES = sorted(SUFFIXES.values(), key=len, reverse=True)
 HISTORY_SUFFIX = SUFFIXES["history"]
 EVALUATIONS_SUFFIX = SUFFIXES["evaluations"]
+JOURNAL_SUFFIX = SUFFIXES["journal"]
+JOURNAL_ADVICE = "remove it, or put back the journal train.py wrote, to plot the run"
 
 
 class RunError(Exception):
@@ -70,7 +72,7 @@ class Run:
 def newest_run(log_dir: str) -> str:
     """Prefix path of the run in `log_dir` whose history was written last."""
     if not os.path.isdir(log_dir):
-        raise RunError("no log directory %s: train first (python train.py GAME) or name a run" % log_dir)
+        raise RunError("no log directory %s: train first (python train.py GAME) or name a run" % cli.shown(log_dir))
     try:
         names = os.listdir(log_dir)
     except OSError as error:
@@ -114,14 +116,15 @@ def find_run(target: str | None = None, log_dir: str = "log") -> str:
             prefix = candidate[: -len(suffix)]
             if os.path.lexists(prefix + HISTORY_SUFFIX):
                 return prefix
-            raise RunError("%s is not a run file: no %s beside it" % (candidate, prefix + HISTORY_SUFFIX))
+            raise RunError("%s is not a run file: no %s beside it" % (cli.shown(candidate),
+                                                                       cli.shown(prefix + HISTORY_SUFFIX)))
     if os.path.isfile(target):
         raise RunError("%s is not a run file: name a run (log/GAME.OPTIMIZER.EPISODES.POP), one of its "
-                       "files (RUN%s) or a log directory" % (target, ", RUN".join(SUFFIXES.values())))
+                       "files (RUN%s) or a log directory" % (cli.shown(target), ", RUN".join(SUFFIXES.values())))
     if any(target.endswith(suffix) for suffix in RUN_FILE_SUFFIXES):
-        raise RunError("no run file %s" % target)
-    raise RunError("no run %s: there is no %s" % (target, " nor ".join(candidate + HISTORY_SUFFIX
-                                                                      for candidate in candidates)))
+        raise RunError("no run file %s" % cli.shown(target))
+    raise RunError("no run %s: there is no %s" % (cli.shown(target), " nor ".join(
+        cli.shown(candidate + HISTORY_SUFFIX) for candidate in candidates)))
 
 
 def _read_table(path: str, what: str = "a run's .hist.json or .log.json file") -> tuple[dict, dict[str, np.ndarray]]:
@@ -142,22 +145,48 @@ def _read_table(path: str, what: str = "a run's .hist.json or .log.json file") -
     columns, rows = document["columns"], document["rows"]
     if not all(isinstance(column, str) for column in columns) or len(set(columns)) != len(columns):
         raise RunError("%s is not a run file: its columns are not distinct names; give the path of %s" % (shown, what))
+    meta = document.get("meta")
+    return meta if isinstance(meta, dict) else {}, _as_columns(path, "give the path of " + what, columns, rows)
+
+
+def _as_columns(path: str, advice: str, columns: list, rows: list) -> dict[str, np.ndarray]:
+    """The table of `rows` (lists, one value per column) as float arrays by column, as _read_table says;
+    a RunError ending in `advice` for a row that is not one."""
+    shown = cli.shown(path)
     for number, row in enumerate(rows):
         if not isinstance(row, list) or len(row) != len(columns):
-            raise RunError("%s is not a run file: row %d does not match its %d columns; give the path of %s"
-                           % (shown, number, len(columns), what))
+            raise RunError("%s is not a run file: row %d does not match its %d columns; %s"
+                           % (shown, number, len(columns), advice))
         if not all(value is None or isinstance(value, numbers.Real) for value in row):  # true/false: 1/0
-            raise RunError("%s is not a run file: row %d holds a value that is not a number; give the path of %s"
-                           % (shown, number, what))
+            raise RunError("%s is not a run file: row %d holds a value that is not a number; %s"
+                           % (shown, number, advice))
     try:
         values = np.array([[math.nan if value is None else float(value) for value in row] for row in rows],
                           dtype=float).reshape(len(rows), len(columns))
     except OverflowError:
-        raise RunError("%s is not a run file: a row holds an integer too large for a float; give the path of %s"
-                       % (shown, what)) from None
+        raise RunError("%s is not a run file: a row holds an integer too large for a float; %s"
+                       % (shown, advice)) from None
     values[~(np.abs(values) <= MAX_PLOTTED_MAGNITUDE)] = math.nan  # NaN too: the comparison is False
-    meta = document.get("meta")
-    return meta if isinstance(meta, dict) else {}, {column: values[:, index] for index, column in enumerate(columns)}
+    return {column: values[:, index] for index, column in enumerate(columns)}
+
+
+def _journal_rows(path: str) -> dict[str, list[dict]] | None:
+    """{"generation": [...], "evaluation": [...]}: the named rows of a run's journal (NAME.rows.jsonl), None if
+    it has none; RunError in one line for one that is not a regular file of sane size."""
+    if not os.path.lexists(path):  # not isfile: a FIFO or device there is refused, not skipped
+        return None
+    try:
+        documents = run_files.read_json_lines(path, JOURNAL_ADVICE)
+    except cli.InputFileError as error:
+        raise RunError(str(error)) from None
+    return {kind: [document[kind] for document in documents if isinstance(document.get(kind), dict)]
+            for kind in ("generation", "evaluation")}
+
+
+def _journal_table(path: str, rows: list[dict], columns) -> dict[str, np.ndarray]:
+    """The journal's named `rows` as _read_table's columns, `columns` of them."""
+    columns = list(columns)
+    return _as_columns(path, JOURNAL_ADVICE, columns, [[row.get(column) for column in columns] for row in rows])
 
 
 def _require_columns(path: str, table: dict, required, what: str) -> None:
@@ -180,15 +209,26 @@ def load_run(prefix: str) -> Run:
     history_path = prefix + HISTORY_SUFFIX
     meta, history = _read_table(history_path, "a run's .hist.json file")
     _require_columns(history_path, history, HISTORY_COLUMNS, "a run history")
+    journal_path = prefix + JOURNAL_SUFFIX
+    journal = _journal_rows(journal_path) or {"generation": [], "evaluation": []}
+    # The tables are rewritten at most once a second during a run, so after a kill they can lag the journal,
+    # which has every row on disk.
+    if len(journal["generation"]) > len(history["generation"]):
+        history = _journal_table(journal_path, journal["generation"], history)
     if len(history["generation"]) == 0:
         raise RunError("run %s has no completed generation yet" % cli.shown(prefix))
     evaluations_path = prefix + EVALUATIONS_SUFFIX
     if os.path.lexists(evaluations_path):  # not isfile: a FIFO or device there is refused, not skipped
         _, evaluations = _read_table(evaluations_path, "a run's .log.json file")
         _require_columns(evaluations_path, evaluations, EVALUATION_COLUMNS, "a run's evaluations")
+        columns = list(evaluations)
     else:  # the history repeats each evaluation's score, without its spread
         evaluated = np.isfinite(history.get("eval_score", np.full(len(history["generation"]), math.nan)))
         evaluations = {column: history[column][evaluated] for column in EVALUATION_COLUMNS if column in history}
+        columns = list(journal["evaluation"][0]) if journal["evaluation"] else []
+    if len(journal["evaluation"]) > len(evaluations.get("generation", ())):
+        evaluations = _journal_table(journal_path, journal["evaluation"], columns)
+        _require_columns(journal_path, evaluations, EVALUATION_COLUMNS, "a run's journal")
     if "eval_score" not in evaluations:
         evaluations = {"generation": np.zeros(0), "elapsed_s": np.zeros(0), "eval_score": np.zeros(0)}
     return Run(_run_name(meta, prefix), prefix, meta, history, evaluations)
@@ -413,9 +453,9 @@ def dpi_value(text: str) -> int:
     try:
         dpi = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError("give a whole number of dots per inch, not %r" % text) from None
+        raise argparse.ArgumentTypeError("give a whole number of dots per inch, not %s" % cli.quoted(text)) from None
     if not DPI_RANGE[0] <= dpi <= DPI_RANGE[1]:
-        raise argparse.ArgumentTypeError("give %d to %d dots per inch, not %d" % (DPI_RANGE + (dpi,)))
+        raise argparse.ArgumentTypeError("give %d to %d dots per inch, not %s" % (DPI_RANGE + (cli.quoted(dpi),)))
     return dpi
 
 
@@ -447,7 +487,7 @@ def main(argv=None) -> int:
             warnings.simplefilter("ignore")
             save_figure(plot_run(run), output, arguments.dpi)
     except RunError as error:
-        print("error: %s" % error, file=sys.stderr)
+        print("error: %s" % cli.shortened(str(error)), file=sys.stderr)  # bounded, whatever a message quoted
         return 2
     print(format_summary(summary(run)))
     print("wrote %s" % output)

@@ -6,7 +6,7 @@ run seed is not 0, or the name --run_name gives) plus
   .best.json  best evaluated parameters and their score
   .hist.json  one row per generation
   .log.json   one row per evaluation of the mean
-  .state.pkl  checkpoint for --resume (the optimizer's state, how many rows the run has)
+  .ckpt       checkpoint for --resume (the optimizer's state, how many rows the run has): data only
   .rows.jsonl every row above, appended as it comes: what a resume takes its rows from
 log/README.md describes every field.
 """
@@ -14,16 +14,16 @@ log/README.md describes every field.
 import errno
 import fcntl
 import hashlib
-import importlib
-import io
 import json
 import math
 import os
-import pickle
 import shutil
 import socket
+import stat
 import tempfile
 import time
+
+import numpy as np
 
 import cli
 
@@ -32,7 +32,7 @@ SUFFIXES = {
     "best": ".best.json",
     "history": ".hist.json",
     "evaluations": ".log.json",
-    "checkpoint": ".state.pkl",
+    "checkpoint": ".ckpt",
     "journal": ".rows.jsonl",
 }
 
@@ -60,9 +60,27 @@ def safe_file_name(text):
                    for character in text)
 
 
+LOCK_SUFFIX = ".lock"
+ASIDE_SUFFIX = ".replaced"  # NAME.replaced/: where --fresh keeps the old run's files until the new one has a generation
+JOURNAL_MAX_BYTES = 1 << 30  # a row is under 1 kB: a million generations, and a bound on what a wrong file costs
+
+
 def lock_path(log_dir, name):
     """The file whose lock says a live run owns `name`'s files (it stays when the run ends)."""
-    return os.path.join(log_dir, name + ".lock")
+    return os.path.join(log_dir, name + LOCK_SUFFIX)
+
+
+def aside_path(log_dir, name):
+    """The directory --fresh moves the old run's files into until the new run has saved a generation."""
+    return os.path.join(log_dir, name + ASIDE_SUFFIX)
+
+
+def is_real_directory(path):
+    """True if `path` is a directory itself, not a symbolic link to one (which is never followed here)."""
+    try:
+        return stat.S_ISDIR(os.lstat(path).st_mode)
+    except OSError:
+        return False
 
 
 def run_paths(log_dir, name):
@@ -146,10 +164,53 @@ def json_safe(value):
     return value
 
 
-def append_line(path, text):
-    """Append one line to `path` with one write: a kill leaves whole lines, but perhaps a last one torn."""
-    with open(path, "a", encoding="utf-8") as stream:
-        stream.write(text + "\n")
+def open_for_appending(path):
+    """A descriptor appending to the regular file `path` (made if missing), never through a symbolic link
+    and without blocking on a FIFO put there; OSError, naming `path`, for anything else at that path."""
+    try:
+        handle = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC,
+                         0o666)
+    except OSError as error:
+        if error.errno == errno.ELOOP:
+            raise OSError(errno.ELOOP, "it is a symbolic link, which is never followed", path) from None
+        if error.errno == errno.ENXIO:  # a FIFO no one reads
+            raise OSError(errno.ENXIO, "it is a FIFO, not a regular file", path) from None
+        raise
+    if not stat.S_ISREG(os.fstat(handle).st_mode):
+        os.close(handle)
+        raise OSError(errno.EINVAL, "it is not a regular file", path)
+    os.set_blocking(handle, True)
+    return handle
+
+
+class LineAppender:
+    """Lines appended to one file through a descriptor opened once: what is put at its path later (a symbolic
+    link to a file elsewhere) is never written through. reopen() after the file is replaced on purpose."""
+
+    def __init__(self, path):
+        self.path = path
+        self.handle = None
+
+    def reopen(self):
+        self.close()
+        self.handle = open_for_appending(self.path)
+
+    def append(self, text):
+        """One line, with one write: a kill leaves whole lines, but perhaps a last one torn."""
+        if self.handle is None:
+            self.reopen()
+        data = (text + "\n").encode("utf-8")
+        while data:
+            data = data[os.write(self.handle, data):]
+
+    def sync(self):
+        if self.handle is not None:
+            os.fsync(self.handle)
+
+    def close(self):
+        if self.handle is not None:
+            os.close(self.handle)
+            self.handle = None
 
 
 def sync_file(path):
@@ -161,18 +222,22 @@ def sync_file(path):
         os.close(handle)
 
 
-def read_json_lines(path):
-    """The JSON objects of `path`, one a line, up to the first line that is not one (a write a kill tore)."""
+def read_json_lines(path, advice, limit=JOURNAL_MAX_BYTES):
+    """The JSON objects of `path`, one a line, up to the first line that is not one (a write a kill tore).
+
+    The file is read as every input is (cli.read_regular_file): a regular file of at most `limit` bytes,
+    opened without blocking; cli.InputFileError, ending in `advice`, otherwise.
+    """
+    lines = cli.read_regular_file(path, "a run's journal", limit, advice).split(b"\n")
     documents = []
-    with open(path, encoding="utf-8", errors="replace") as stream:
-        for line in stream:
-            try:
-                document = json.loads(line)
-            except ValueError:
-                break
-            if not line.endswith("\n") or not isinstance(document, dict):
-                break
-            documents.append(document)
+    for line in lines[:-1]:  # the last is what follows the last line break: a torn line, or nothing
+        try:
+            document = json.loads(line.decode("utf-8", errors="replace"))
+        except (ValueError, RecursionError):  # RecursionError: nesting no row of ours has
+            break
+        if not isinstance(document, dict):
+            break
+        documents.append(document)
     return documents
 
 
@@ -191,127 +256,117 @@ def write_json(path, document, sync=True):
 
 # --------------------------------------------------------------------------- checkpoints
 #
-# A checkpoint is a header line with a checksum of the rest, then a pickle. Loading one can never
-# run code: the unpickler below builds only the classes a checkpoint of train.py holds (the
-# optimizers of es.py and the pycma objects inside CMAES, train.Evolution, model's observation
-# statistics, numpy arrays and generators), by their __new__ and state, never their __init__,
-# and calls no function but numpy's own array and generator rebuilders.
+# A checkpoint is data only: a line naming the format, a line with a checksum and the JSON's length,
+# then a JSON document (the settings, counters, and plain_state's trees of the optimizer), then the raw
+# little-endian bytes of the arrays the JSON describes ({"[array]": k} stands for the k-th). Reading one
+# parses JSON and copies numbers out of bytes: nothing in it can name a class, a function or a file.
 
-CHECKPOINT_HEADER = b"train.py checkpoint v2 blake2b-128 "
+CHECKPOINT_MAGIC = b"train.py checkpoint v3 json+arrays\n"
 CHECKPOINT_MAX_BYTES = 4 << 30
-
-# Every class or function a checkpoint of ours names (pycma 4.x, numpy 2.x; `numpy.core` for numpy 1.x),
-# besides pycma's classes, which vary with the run (its step-size rule, its sampler) and are all admitted.
-CHECKPOINT_GLOBALS = frozenset("""
-    train.Evolution model.ObservationStats model.ObservationNormalization
-    es.CMAES es.PEPG es.OpenES es.SimpleGA es.SNES es.Adam es.SGD es.ClipUp es._GeneratorNormal
-    cma.boundary_handler.BoundNone cma.boundary_handler.BoundTransform
-    cma.evolution_strategy.CMAEvolutionStrategy cma.evolution_strategy._CMASolutionDict_functional
-    cma.evolution_strategy._CMAStopDict cma.evolution_strategy._StopTolXStagnation
-    cma.evolution_strategy._cc_from_c1 cma.evolution_strategy._pass cma.logger.CMADataLogger
-    cma.optimization_tools.BestSolution cma.options_parameters.CMAOptions cma.options_parameters.CMAParameters
-    cma.options_parameters.is_feasible cma.recombination_weights.RecombinationWeights
-    cma.sampler.GaussFullSampler cma.sampler.GaussStandardConstant cma.sigma_adaptation.CMAAdaptSigmaCSA
-    cma.transformations.DiagonalDecoding cma.transformations.GenoPheno cma.transformations.RoundIntegerVariables
-    cma.utilities.utils.BlancClass cma.utilities.utils.DictFromTagsInString cma.utilities.utils.ElapsedWCTime
-    cma.utilities.utils.MoreToWrite cma.utilities.utils.SolutionDict
-    numpy.ndarray numpy.dtype numpy.linalg.eigh numpy.random._pcg64.PCG64 numpy.random.bit_generator.SeedSequence
-    numpy._core.multiarray._reconstruct numpy._core.multiarray.scalar numpy._core.numeric._frombuffer
-    numpy.core.multiarray._reconstruct numpy.core.multiarray.scalar numpy.core.numeric._frombuffer
-    numpy.random._pickle.__generator_ctor numpy.random._pickle.__bit_generator_ctor
-    numpy.random.bit_generator.__pyx_unpickle_SeedSequence
-""".split())
-# The only callables a checkpoint may call with its own arguments (pickle's REDUCE): numpy's rebuilders.
-CHECKPOINT_REBUILDERS = frozenset("""
-    numpy.dtype numpy._core.multiarray._reconstruct numpy._core.multiarray.scalar numpy._core.numeric._frombuffer
-    numpy.core.multiarray._reconstruct numpy.core.multiarray.scalar numpy.core.numeric._frombuffer
-    numpy.random._pickle.__generator_ctor numpy.random._pickle.__bit_generator_ctor
-    numpy.random.bit_generator.__pyx_unpickle_SeedSequence
-""".split())
+# Every array dtype a checkpoint may hold: booleans, integers and floats, little-endian.
+CHECKPOINT_DTYPES = frozenset(("|b1", "|i1", "<i2", "<i4", "<i8", "|u1", "<u2", "<u4", "<u8", "<f4", "<f8"))
+ARRAY_MARK = "[array]"  # {"[array]": k} stands for the k-th array: no setting or attribute has that name
+# The pickled checkpoints of train.py before v3: recognised to be refused, never read.
+LEGACY_CHECKPOINT_HEADER = b"train.py checkpoint v2 blake2b-128 "
+LEGACY_CHECKPOINT_SUFFIX = ".state.pkl"
 
 
-# Objects of ours and pycma's are made by a builtin's __new__, which takes no action; a class with a __new__
-# of its own (numpy's memmap opens a file) is never made from a checkpoint's arguments.
-_PLAIN_NEW = (object.__new__, dict.__new__, list.__new__, set.__new__, tuple.__new__)
+def legacy_refusal(path):
+    """Why a checkpoint of the old pickle format is not read, and what to do."""
+    return ("%s is a checkpoint in train.py's old pickle format, which can run code when read, so it is not read: "
+            "if you wrote it yourself, convert it with `python legacy_checkpoint.py %s` (that trusts the file), else "
+            "start over with --fresh" % (path, path))
 
 
-class _DataOnlyUnpickler(pickle._Unpickler):
-    """pickle's own (pure-Python) unpickler with every way of running code closed but the allowed ones."""
+def encode_checkpoint(document):
+    """The bytes of a checkpoint holding `document`: JSON-able values and numpy arrays, nested."""
+    arrays, blocks, offset = [], [], 0
 
-    dispatch = dict(pickle._Unpickler.dispatch)
+    def lifted(value):
+        if isinstance(value, np.ndarray):
+            # Its memory order is kept: BLAS may round a product of Fortran-ordered arrays differently.
+            fortran = value.ndim > 1 and value.flags.f_contiguous and not value.flags.c_contiguous
+            array = value.astype(value.dtype.newbyteorder("<"), copy=False)
+            if array.dtype.str not in CHECKPOINT_DTYPES:
+                raise TypeError("a checkpoint cannot hold an array of %s" % value.dtype)
+            nonlocal offset
+            arrays.append({"dtype": array.dtype.str, "shape": list(array.shape), "offset": offset, "order": "F" if fortran else "C"})
+            blocks.append(array.tobytes(order="F" if fortran else "C"))
+            offset += len(blocks[-1])
+            return {ARRAY_MARK: len(arrays) - 1}
+        if isinstance(value, dict):
+            return {key: lifted(item) for key, item in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [lifted(item) for item in value]
+        if isinstance(value, np.generic):
+            return value.item()
+        return value
 
-    def __init__(self, stream, source):
-        super().__init__(stream)
-        self.source = source
-        self.rebuilders = {}  # id(callable) -> its dotted name, for what find_class handed out
-
-    def find_class(self, module, name):
-        dotted = "%s.%s" % (module, name)
-        pycma = module == "cma" or module.startswith("cma.")
-        found = getattr(importlib.import_module(module), name, None) if dotted in CHECKPOINT_GLOBALS or pycma else None
-        if found is None or (dotted not in CHECKPOINT_GLOBALS and not isinstance(found, type)):
-            raise CheckpointError("%s needs %s, which no checkpoint of train.py holds: it is not ours (or was "
-                                  "tampered with), refused without running it" % (self.source, dotted))
-        if dotted in CHECKPOINT_REBUILDERS:
-            self.rebuilders[id(found)] = dotted
-        return found
-
-    def load_reduce(self):
-        if id(self.stack[-2]) not in self.rebuilders:
-            raise CheckpointError("%s asks to call %r, which a checkpoint of train.py never does: refused"
-                                  % (self.source, self.stack[-2]))
-        super().load_reduce()
-
-    def load_newobj(self):  # cls.__new__(cls, *args): no __init__ runs
-        made = self.stack[-2]
-        if not isinstance(made, type) or made.__new__ not in _PLAIN_NEW:
-            raise CheckpointError("%s builds %r in a way no checkpoint of train.py does: refused" % (self.source, made))
-        super().load_newobj()
-
-    def refuse_instantiation(self):
-        raise CheckpointError("%s calls a class's constructor, which a checkpoint of train.py never does: refused"
-                              % self.source)
-
-    dispatch[pickle.REDUCE[0]] = load_reduce
-    dispatch[pickle.NEWOBJ[0]] = load_newobj
-    dispatch[pickle.INST[0]] = refuse_instantiation
-    dispatch[pickle.OBJ[0]] = refuse_instantiation
-    dispatch[pickle.NEWOBJ_EX[0]] = refuse_instantiation
+    text = json.dumps({"document": lifted(document), "arrays": arrays}, separators=(",", ":")).encode("utf-8")
+    body = text + b"".join(blocks)
+    digest = hashlib.blake2b(body, digest_size=16).hexdigest()
+    return CHECKPOINT_MAGIC + ("%s %d\n" % (digest, len(text))).encode("ascii") + body
 
 
-def load_data_only(data, source):
-    """Unpickle `data` (from `source`, for messages) admitting only what a checkpoint of ours holds."""
+def decode_checkpoint(data, source):
+    """The document of the checkpoint bytes `data` (from `source`, for messages); CheckpointError if they are
+    damaged, of the old pickle format, or anything but a checkpoint of ours."""
+    if data.startswith(LEGACY_CHECKPOINT_HEADER) or data.startswith(b"\x80"):
+        raise CheckpointError(legacy_refusal(source))
+    if not data.startswith(CHECKPOINT_MAGIC):
+        raise CheckpointError("%s is not a checkpoint of train.py: start over with --fresh" % source)
+    line, _, body = data[len(CHECKPOINT_MAGIC):].partition(b"\n")
+    digest, _, length = line.partition(b" ")
+    if hashlib.blake2b(body, digest_size=16).hexdigest().encode("ascii") != digest:
+        raise CheckpointError("%s does not match its checksum (damaged or edited): start over with --fresh, or "
+                              "restore it from a backup" % source)
+    damaged = "%s is damaged or not ours (%%s): start over with --fresh" % source
     try:
-        return _DataOnlyUnpickler(io.BytesIO(data), source).load()
-    except CheckpointError:
-        raise
-    except (Exception, RecursionError) as error:  # truncated, or bytes that are no pickle
-        raise CheckpointError("%s is damaged (%s): start over with --fresh" % (source, type(error).__name__)) from None
+        text_length = int(length)
+        parsed = json.loads(body[:text_length])
+        blob = memoryview(body)[text_length:]
+        arrays = [_array_from(blob, description) for description in parsed["arrays"]]
+        return _with_arrays(parsed["document"], arrays)
+    except (ValueError, TypeError, KeyError, IndexError, RecursionError, OverflowError, MemoryError) as error:
+        raise CheckpointError(damaged % type(error).__name__) from None
+
+
+def _array_from(blob, description):
+    dtype, shape, offset, order = description["dtype"], description["shape"], description["offset"], description["order"]
+    if dtype not in CHECKPOINT_DTYPES or not all(isinstance(size, int) and size >= 0 for size in shape) \
+            or not isinstance(offset, int) or offset < 0 or order not in ("C", "F"):
+        raise ValueError("an array description is not one of ours")
+    count = math.prod(shape)
+    itemsize = np.dtype(dtype).itemsize
+    if offset + count * itemsize > len(blob):
+        raise ValueError("an array runs past the end of the file")
+    stored = np.frombuffer(blob, dtype=dtype, count=count, offset=offset).reshape(shape, order=order)
+    # A copy of its own (writable, the file's bytes let go), in its memory order and this machine's byte order.
+    return stored.astype(stored.dtype.newbyteorder("="), order="K")
+
+
+def _with_arrays(value, arrays):
+    if isinstance(value, dict):
+        if len(value) == 1 and ARRAY_MARK in value:
+            return arrays[value[ARRAY_MARK]]
+        return {key: _with_arrays(item, arrays) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_with_arrays(item, arrays) for item in value]
+    return value
 
 
 def write_checkpoint(path, checkpoint, sync=True):
-    payload = pickle.dumps(checkpoint, protocol=pickle.HIGHEST_PROTOCOL)
-    digest = hashlib.blake2b(payload, digest_size=16).hexdigest().encode("ascii")
-    write_atomically(path, CHECKPOINT_HEADER + digest + b"\n" + payload, sync)
+    write_atomically(path, encode_checkpoint(checkpoint), sync)
 
 
 def read_checkpoint(path):
-    """The checkpoint saved at `path`, its checksum verified (checkpoints older than the checksum have none);
-    CheckpointError if it is missing, damaged, or anything but ours."""
+    """The checkpoint saved at `path`, its checksum verified; CheckpointError if it is missing, damaged, of the
+    old pickle format, or anything but ours."""
     try:
         data = cli.read_regular_file(path, "a checkpoint written by train.py", CHECKPOINT_MAX_BYTES)
     except cli.InputFileError as error:
         raise CheckpointError(str(error)) from None
-    if data.startswith(CHECKPOINT_HEADER):
-        digest, _, payload = data[len(CHECKPOINT_HEADER):].partition(b"\n")
-        if hashlib.blake2b(payload, digest_size=16).hexdigest().encode("ascii") != digest:
-            raise CheckpointError("%s does not match its checksum (damaged or edited): start over with --fresh, or "
-                                  "restore it from a backup" % path)
-    elif data.startswith(b"\x80"):  # a pickle from before the header
-        payload = data
-    else:
-        raise CheckpointError("%s is not a checkpoint of train.py: start over with --fresh" % path)
-    checkpoint = load_data_only(payload, path)
+    checkpoint = decode_checkpoint(data, path)
     if not isinstance(checkpoint, dict):
         raise CheckpointError("%s is not a checkpoint of train.py: start over with --fresh" % path)
     return checkpoint
@@ -336,28 +391,48 @@ class RunLock:
         self.handle = None
 
     def acquire(self):
-        handle = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        handle = self._open()
         try:
             fcntl.lockf(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as error:
+            holder = self._holder(handle) if error.errno in (errno.EACCES, errno.EAGAIN) else None
             os.close(handle)
-            if error.errno not in (errno.EACCES, errno.EAGAIN):
+            if holder is None:
                 raise RunLockedError("cannot lock %s (%s): put --log_dir on a filesystem with locks" % (
                     self.path, error.strerror)) from None
             raise RunLockedError("%s is in use by %s: wait for that run to end, stop it, or give this one another "
-                                 "--run_name or --log_dir" % (os.path.dirname(self.path) or ".",
-                                                             self._holder())) from None
+                                 "--run_name or --log_dir" % (os.path.dirname(self.path) or ".", holder)) from None
         os.ftruncate(handle, 0)
         os.write(handle, ("pid %d on host %s since %s\n" % (os.getpid(), socket.gethostname(),
                                                               time.strftime("%Y-%m-%dT%H:%M:%S%z"))).encode())
         self.handle = handle
         return self
 
-    def _holder(self):
+    def _open(self):
+        """The lock file's descriptor, the file made if missing; RunLockedError unless it is a regular file
+        (the next run truncates and writes it: a symbolic link there would have it overwrite the target)."""
+        try:
+            handle = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o666)
+        except OSError as error:
+            if error.errno not in (errno.ELOOP, errno.EISDIR, errno.ENXIO, errno.EOPNOTSUPP):
+                raise
+            handle = None
+        if handle is not None:
+            if stat.S_ISREG(os.fstat(handle).st_mode):
+                return handle
+            os.close(handle)
+        try:
+            kind = cli.kind_of(os.lstat(self.path).st_mode)
+        except OSError:
+            kind = "not a regular file"
+        raise RunLockedError("%s is %s, not the plain file a run's lock is: remove it%s and start again" % (
+            cli.shown(self.path), kind, " (what it points to is left alone)" if kind == "a symbolic link" else ""))
+
+    def _holder(self, handle):
+        """Who holds the lock, as the lock file `handle` (open, not locked by us) says."""
         for _ in range(20):  # the holder writes its name right after it takes the lock
             try:
-                with open(self.path, encoding="utf-8", errors="replace") as stream:
-                    text = stream.read(200).strip()
+                text = os.pread(handle, 200, 0).decode("utf-8", errors="replace").strip()
             except OSError:
                 text = ""
             if text:
@@ -378,20 +453,30 @@ def set_aside(places, aside_directory):
     existing = {path: name for path, name in places.items() if os.path.lexists(path)}
     if not existing:
         return False
-    if os.path.isdir(aside_directory):
-        shutil.rmtree(aside_directory)
-    os.makedirs(aside_directory)
+    remove_aside(aside_directory)
+    os.makedirs(aside_directory)  # FileExistsError if a link or file is there (check_settings refuses that first)
     for path, name in existing.items():
         os.replace(path, os.path.join(aside_directory, name))
     return True
 
 
 def put_back(places, aside_directory):
-    """Undo set_aside: move what `aside_directory` holds back to its place where nothing took it since."""
-    if not os.path.isdir(aside_directory):
+    """Undo set_aside before the new run has a generation: move what `aside_directory` holds back to its place,
+    over what the new run made there meanwhile (an empty journal, CSV headers: kept, the old journal would be
+    lost and the old checkpoint could not resume). Nothing when it is a symbolic link: that is not the run's."""
+    if not is_real_directory(aside_directory):
         return False
     for path, name in places.items():
-        if os.path.lexists(os.path.join(aside_directory, name)) and not os.path.lexists(path):
-            os.replace(os.path.join(aside_directory, name), path)
-    shutil.rmtree(aside_directory, ignore_errors=True)
+        kept = os.path.join(aside_directory, name)
+        if os.path.lexists(kept):
+            if is_real_directory(path):  # the new run's tensorboard directory: a rename cannot replace it
+                shutil.rmtree(path)
+            os.replace(kept, path)
+    remove_aside(aside_directory)
     return True
+
+
+def remove_aside(aside_directory):
+    """Delete the directory set_aside made, if it is one: a symbolic link there, and what it points to, stay."""
+    if is_real_directory(aside_directory):
+        shutil.rmtree(aside_directory, ignore_errors=True)

@@ -68,6 +68,71 @@ class ProgressLine:
         pass
 
 
+EVALUATION_PROGRESS_DELAY_S = 1.0  # on a terminal, an evaluation shorter than this shows no progress (most take less)
+EVALUATION_PROGRESS_REDRAW_S = 0.25  # on a terminal, the progress line is redrawn at most this often
+EVALUATION_PROGRESS_LINE_S = 5.0  # elsewhere (a log file), a progress line this often, the first after as long
+REDRAW_LINE = "\x1b[1A\x1b[2K"  # cursor up a line, erase it: whole lines pass the launcher at once, a lone \r would wait
+
+
+class EvaluationProgress:
+    """`evaluating: 12/32 episodes, about 40s left` while an evaluation of the mean runs, as the master's gather
+    (train.JobDispatcher) counts its episodes back: on a terminal one line redrawn in place, else a line every
+    EVALUATION_PROGRESS_LINE_S. The time left counts down to when the episodes would all be back at the pace of
+    those back so far."""
+
+    def __init__(self, terminal):
+        self.terminal = terminal
+        self.total = self.done = 0
+        self.started_at = self.shown_at = None  # when the first episode was given out; when a line was last shown
+        self.done_at = None  # when the last episodes came back
+
+    def start(self, total):
+        """A new gather, with `total` evaluation episodes among its jobs (0: none)."""
+        self.end()
+        self.total, self.done, self.started_at, self.shown_at = total, 0, None, None
+
+    def given(self):
+        """An evaluation job was handed out: the evaluation's clock starts at the first."""
+        if self.started_at is None:
+            self.started_at = time.monotonic()
+
+    def add(self, episodes):
+        """`episodes` of the evaluation came back."""
+        self.done += episodes
+        self.done_at = time.monotonic()
+        self.tick()
+
+    def tick(self):
+        """Show the progress if it is time to (the gather calls this between its looks, and on every result)."""
+        if not self.total or self.started_at is None or self.done >= self.total:
+            return
+        now = time.monotonic()
+        if self.terminal:
+            due = now - self.started_at >= EVALUATION_PROGRESS_DELAY_S and (
+                self.shown_at is None or now - self.shown_at >= EVALUATION_PROGRESS_REDRAW_S)
+        else:
+            due = now - (self.shown_at or self.started_at) >= EVALUATION_PROGRESS_LINE_S
+        if due:
+            self._show(now)
+
+    def end(self):
+        """The gather is over (done, interrupted or failed): a line redrawn on a terminal is left saying how far
+        the evaluation got and in how long, not what was left."""
+        if self.terminal and self.shown_at is not None:
+            print("%sevaluated %d/%d episodes in %s" % (REDRAW_LINE, self.done, self.total, format_duration(
+                time.monotonic() - self.started_at)), flush=True)
+        self.total = 0
+        self.shown_at = None
+
+    def _show(self, now):
+        line = "evaluating: %d/%d episodes" % (self.done, self.total)
+        if self.done:
+            ends_at = self.started_at + (self.done_at - self.started_at) * self.total / self.done
+            line += ", about %s left" % format_duration(max(0.0, ends_at - now))
+        print((REDRAW_LINE if self.terminal and self.shown_at is not None else "") + line, flush=True)
+        self.shown_at = now
+
+
 class CsvSink:
     """NAME.hist.csv and NAME.log.csv beside the JSON files, a row appended (and flushed) as it comes.
 
@@ -85,7 +150,8 @@ class CsvSink:
             writer.writerow(columns[kind])
             writer.writerows([[csv_value(row.get(column)) for column in columns[kind]] for row in rows_so_far[kind]])
             run_files.write_atomically(path, header_and_rows.getvalue().encode("utf-8"))
-            self.streams[kind] = open(path, "a", encoding="utf-8", newline="")
+            # Opened once, never through a link put at the path: a row never goes outside the log dir.
+            self.streams[kind] = os.fdopen(run_files.open_for_appending(path), "a", encoding="utf-8", newline="")
 
     def _append(self, kind, row):
         line = io.StringIO()

@@ -35,9 +35,7 @@ import contextlib
 import dataclasses
 import importlib.metadata
 import math
-import pickle
 import platform
-import shutil
 import signal
 import sys
 import time
@@ -72,7 +70,10 @@ JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no roun
 # 461-562: bench/master.py, alternating runs.)
 MESSAGE_COST_S = 100e-6
 MASTER_LOAD_TARGET = 0.01
-STOP_GRACE_S = 10.0  # how long workers told to stop may take to finish the episode they are in
+STOP_GRACE_S = 10.0  # how long workers told to stop may take to answer: only an env stuck inside one step needs it
+# How often a worker in an episode looks for the master's Stop, between two env steps: a look is an MPI progress
+# pass of some microseconds, which every step of a 1 ms env would feel; a stop waits for it at most this long.
+STOP_LOOK_S = 0.1
 SYNC_INTERVAL_S = 1.0  # how often the journal and checkpoint are synced to disk (a kill needs no sync; a power cut)
 # .hist.json and .log.json, which the journal can always rebuild, are rewritten during a run at most this often
 # (and whole at every stop): early in a run a rewrite would otherwise come every generation.
@@ -254,7 +255,8 @@ def hidden_layers(text):
         return None
     sizes = layer_sizes(text)
     if sizes is None:
-        raise argparse.ArgumentTypeError("expected layer sizes such as 64,32 or 0 for a linear policy, got %r" % text)
+        raise argparse.ArgumentTypeError("expected layer sizes such as 64,32 or 0 for a linear policy, got %s"
+                                         % cli.quoted(text))
     return ",".join(map(str, sizes)) or "0"
 
 
@@ -263,7 +265,8 @@ def logger_names(text):
     names = tuple(name for name in text.split(",") if name and name != "none")
     unknown = [name for name in names if name not in run_log.LOGGERS]
     if unknown:
-        raise argparse.ArgumentTypeError("unknown logger %r: choose from %s" % (unknown[0], ", ".join(run_log.LOGGERS)))
+        raise argparse.ArgumentTypeError("unknown logger %s: choose from %s" % (cli.quoted(unknown[0]),
+                                                                               ", ".join(run_log.LOGGERS)))
     return tuple(dict.fromkeys(names))
 
 
@@ -271,7 +274,7 @@ def file_name(text):
     """A name for a run's files: letters, digits, `.`, `_`, `+` and `-`, not starting with `.`."""
     if not text or text.startswith(".") or run_files.safe_file_name(text) != text or len(text) > 200:
         raise argparse.ArgumentTypeError("expected a name of letters, digits, '.', '_', '+' and '-' not starting "
-                                         "with '.', got %r" % text)
+                                         "with '.', got %s" % cli.quoted(text))
     return text
 
 
@@ -282,7 +285,7 @@ def fraction(text):
     except ValueError:
         value = math.nan
     if not 0 <= value <= 1:
-        raise argparse.ArgumentTypeError("expected a fraction from 0 to 1, got %r" % text)
+        raise argparse.ArgumentTypeError("expected a fraction from 0 to 1, got %s" % cli.quoted(text))
     return value
 
 
@@ -319,7 +322,7 @@ def switch(text):
         return True
     if lowered in ("0", "false", "no", "off"):
         return False
-    raise argparse.ArgumentTypeError("expected 1 or 0, got %r" % text)
+    raise argparse.ArgumentTypeError("expected 1 or 0, got %s" % cli.quoted(text))
 
 
 def value_type(field):
@@ -394,6 +397,9 @@ WEIGHT_DECAY_MAX = 1e3
 SHAPING_LIMIT = 1e6  # --fall_penalty
 PROGRESS_WEIGHT_MAX = 1e3
 SECONDS_LIMIT = 10**9  # about 30 years: --time_limit, --job_timeout
+# The shortest --job_timeout: the master looks at its clocks every SILENCE_CHECK_S, and a shorter limit would end runs
+# whose every episode merely takes a second (its message would say "returned nothing for 0 s").
+JOB_TIMEOUT_MIN_S = 1.0
 RANK_MEMORY_BYTES = 150 << 20  # what one rank takes, roughly (a bullet_ant worker measured 136 MiB resident here)
 
 
@@ -411,18 +417,27 @@ def check_settings(settings, run_lock=None):
     try:
         os.makedirs(settings.log_dir, exist_ok=True)
     except OSError as error:
-        raise UsageError("cannot create --log_dir %s (%s)" % (settings.log_dir, error.strerror)) from None
+        raise UsageError("cannot create --log_dir %s (%s)" % (cli.shown(settings.log_dir), error.strerror)) from None
     if not os.access(settings.log_dir, os.W_OK):
-        raise UsageError("--log_dir %s is not writable: pick another directory" % settings.log_dir)
+        raise UsageError("--log_dir %s is not writable: pick another directory" % cli.shown(settings.log_dir))
     if run_lock is None:
         take_run_lock(settings).release()
+    if not settings.resume:
+        check_aside_directory(settings)
     checkpoint = run_files.run_paths(settings.log_dir, settings.run_name)["checkpoint"]
     if settings.resume:
         load_resume_point(checkpoint, settings)
-    elif not settings.fresh and os.path.exists(checkpoint):
-        raise UsageError("%s already holds this run: add --resume to continue it or --fresh to start over"
-                         % checkpoint)
+    elif not settings.fresh:
+        for held in (checkpoint, legacy_checkpoint_path(settings)):
+            if os.path.lexists(held):
+                raise UsageError("%s already holds this run: add --resume to continue it or --fresh to start over"
+                                 % held)
     return game
+
+
+def legacy_checkpoint_path(settings):
+    """Where the run's checkpoint was, in the pickle format before v3 (refused, and set aside by --fresh)."""
+    return os.path.join(settings.log_dir, settings.run_name + run_files.LEGACY_CHECKPOINT_SUFFIX)
 
 
 def check_ranks_fit(settings):
@@ -437,6 +452,15 @@ def check_ranks_fit(settings):
                              machine_memory_bytes() / 2**30))
 
 
+def check_aside_directory(settings):
+    """A new run moves the old files into NAME.replaced/, which it makes and later deletes: refuse anything
+    else at that path (a symbolic link, even a dangling one, or a file), which is never followed nor removed."""
+    aside = run_files.aside_path(settings.log_dir, settings.run_name)
+    if os.path.lexists(aside) and not run_files.is_real_directory(aside):
+        raise UsageError("%s is %s, not the directory a new run sets the old run's files aside in: move it away "
+                         "or remove it, then start again" % (cli.shown(aside), cli.kind_of(os.lstat(aside).st_mode)))
+
+
 def take_run_lock(settings):
     """The run's lock, held by this process from now on; UsageError naming the holder if another run has it."""
     try:
@@ -445,11 +469,65 @@ def take_run_lock(settings):
     except run_files.RunLockedError as error:
         raise UsageError(str(error)) from None
     except OSError as error:
-        raise UsageError("cannot lock the run in --log_dir %s (%s)" % (settings.log_dir, error.strerror)) from None
+        raise UsageError("cannot lock the run in --log_dir %s (%s)" % (cli.shown(settings.log_dir),
+                                                                         error.strerror)) from None
+
+
+def flag_of(field):
+    """The flag that sets a Settings field, as the help spells it: --num_worker, --run_name."""
+    return (dict(field.metadata).get("flags") or ("--" + field.name,))[-1]
+
+
+def check_types(settings):
+    """Every setting of the type its field says, a whole number within 64 bits: a checkpoint's settings come
+    from a file, and what a refusal quotes of them stays short."""
+    for field in dataclasses.fields(Settings):
+        value, kind = getattr(settings, field.name), value_type(field)
+        if value is None and type(None) in typing.get_args(field.type):
+            continue
+        if kind is float:
+            fits = isinstance(value, (int, float)) and not isinstance(value, bool)
+        elif kind is int:
+            fits = isinstance(value, int) and not isinstance(value, bool) and -2**63 <= value < 2**63
+        elif kind is tuple:  # --logger's names (a list once the settings went through JSON)
+            fits = isinstance(value, (tuple, list)) and all(isinstance(item, str) for item in value)
+        else:
+            fits = type(value) is kind
+        if not fits:
+            expected = {int: "a whole number of at most 19 digits", float: "a number", bool: "1 or 0",
+                        str: "a text", tuple: "a list of names"}[kind]
+            raise UsageError("%s must be %s, got %s" % (flag_of(field), expected, cli.quoted(value)))
+
+
+def reserved_run_name_endings():
+    """{ending: a suffix starting with it}: what a run name may not end in, the first part of every suffix of a
+    run's files (run R.best would write R.best.json, run R's best file, under a lock of its own)."""
+    suffixes = list(run_files.SUFFIXES.values()) + list(run_log.CSV_SUFFIXES.values()) + [
+        run_files.LOCK_SUFFIX, run_files.ASIDE_SUFFIX, run_files.LEGACY_CHECKPOINT_SUFFIX]
+    return {"." + suffix.split(".")[1]: suffix for suffix in reversed(suffixes)}
+
+
+def check_run_name(settings):
+    """A run name of file-name characters that cannot be taken for another run's file."""
+    if settings.chosen_run_name is not None:
+        try:
+            file_name(settings.chosen_run_name)
+        except argparse.ArgumentTypeError as error:
+            raise UsageError("--run_name: %s" % error) from None
+    name = settings.run_name
+    endings = reserved_run_name_endings()
+    for ending, suffix in endings.items():
+        if name.endswith(ending):
+            owner = name[:-len(ending)]
+            raise UsageError("--run_name %s ends in %s, like the files of the run %s (%s): the two runs' files would "
+                             "be mixed up; give a name that ends in none of %s" % (
+                                 name, ending, owner, owner + suffix, ", ".join(sorted(endings))))
 
 
 def check_values(settings):
     """The checks of check_settings that need no file: every number sane, the game known; returns the game."""
+    check_types(settings)
+    check_run_name(settings)
     positive = ("num_worker", "num_worker_trial", "num_episode", "eval_episodes")
     if not 0 <= settings.restarts <= 1000:
         raise UsageError("--restarts must be from 0 to 1000, got %d" % settings.restarts)
@@ -499,9 +577,9 @@ def check_values(settings):
     if not (settings.silence_timeout == 0 or 3 * mpi_protocol.HEARTBEAT_S <= settings.silence_timeout <= SECONDS_LIMIT):
         raise UsageError("--silence_timeout must be 0 (wait forever) or from %g to %d seconds, got %s"
                          % (3 * mpi_protocol.HEARTBEAT_S, SECONDS_LIMIT, settings.silence_timeout))
-    if not (0 <= settings.job_timeout <= SECONDS_LIMIT):
-        raise UsageError("--job_timeout must be zero (no limit) or a positive number of seconds up to %d, got %s"
-                         % (SECONDS_LIMIT, settings.job_timeout))
+    if not (settings.job_timeout == 0 or JOB_TIMEOUT_MIN_S <= settings.job_timeout <= SECONDS_LIMIT):
+        raise UsageError("--job_timeout must be 0 (no limit) or from %g to %d seconds, got %s"
+                         % (JOB_TIMEOUT_MIN_S, SECONDS_LIMIT, settings.job_timeout))
     if settings.target is not None and not math.isfinite(settings.target):
         raise UsageError("--target must be a finite score")
     if not 0 <= settings.seed_start < 2**63:
@@ -548,11 +626,30 @@ def check_values(settings):
 
 
 def settings_from_checkpoint(saved, **overrides):
-    """The Settings a checkpoint was written with (a dict), fields added since then at their defaults."""
+    """The Settings a checkpoint was written with (a dict), fields added since then at their defaults; TypeError
+    if a value is not of its field's kind (a file's values are data: never taken for another kind)."""
     if dataclasses.is_dataclass(saved):  # checkpoints written before settings were saved as a dict
         saved = vars(saved)
-    known = {field.name for field in dataclasses.fields(Settings)}
-    return Settings(**dict({name: value for name, value in saved.items() if name in known}, **overrides))
+    fields = {field.name: field for field in dataclasses.fields(Settings)}
+    taken = {}
+    for name, value in saved.items():
+        if name in fields and name not in overrides:
+            taken[name] = setting_of_its_kind(fields[name], value)
+    return Settings(**dict(taken, **overrides))
+
+
+def setting_of_its_kind(field, value):
+    """`value` as `field`'s kind (a JSON list for a tuple, an int for a float); TypeError if it is not one."""
+    kind = value_type(field)
+    if value is None and type(None) in typing.get_args(field.type):
+        return None
+    if kind is tuple and isinstance(value, (list, tuple)) and all(isinstance(item, str) for item in value):
+        return tuple(value)
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(value, kind) and (kind is bool or not isinstance(value, bool)):
+        return value
+    raise TypeError("its setting %s is not a %s" % (field.name, kind.__name__))
 
 
 def ignored_on_resume(command_settings, saved_settings, names_given):
@@ -571,10 +668,10 @@ def journal_rows(checkpoint, journal, counts):
     if not (isinstance(counts, dict) and all(isinstance(counts.get(kind), int) for kind in ("history", "evaluations"))):
         raise UsageError("%s has no valid row counts: it is damaged or not ours; start over with --fresh" % checkpoint)
     try:
-        documents = run_files.read_json_lines(journal)
-    except OSError as error:
-        raise UsageError("cannot read %s (%s), which holds the run's rows: start over with --fresh"
-                         % (journal, error.strerror)) from None
+        documents = run_files.read_json_lines(journal, "it holds the run's rows: put back the journal train.py "
+                                                       "wrote, or start over with --fresh")
+    except cli.InputFileError as error:
+        raise UsageError(str(error)) from None
     history = [document["generation"] for document in documents if isinstance(document.get("generation"), dict)]
     evaluations = [document["evaluation"] for document in documents if isinstance(document.get("evaluation"), dict)]
     if len(history) < counts["history"] or len(evaluations) < counts["evaluations"]:
@@ -587,6 +684,9 @@ def journal_rows(checkpoint, journal, counts):
 def load_resume_point(checkpoint, command_settings):
     """(settings, game, evolution, saved) of the checkpoint that `command_settings` resumes, every part checked
     first: a missing, damaged, foreign or inconsistent checkpoint is a one-line UsageError before any rank starts."""
+    legacy = legacy_checkpoint_path(command_settings)
+    if not os.path.exists(checkpoint) and os.path.lexists(legacy):
+        raise UsageError(run_files.legacy_refusal(legacy))
     if not os.path.exists(checkpoint):
         aside = os.path.join(command_settings.log_dir, command_settings.run_name + ".replaced")
         if os.path.exists(os.path.join(aside, os.path.basename(checkpoint))):
@@ -598,42 +698,38 @@ def load_resume_point(checkpoint, command_settings):
         if "history_rows" not in saved:  # rows live in the journal; the checkpoint says how many are the run's
             journal = run_files.run_paths(command_settings.log_dir, command_settings.run_name)["journal"]
             saved.update(journal_rows(checkpoint, journal, saved.get("rows")))
-        for key, kinds in (("settings", dict), ("evolution", bytes), ("history_rows", list),
+        for key, kinds in (("settings", dict), ("evolution", dict), ("history_rows", list),
                            ("evaluation_rows", list), ("elapsed_s", (int, float))):
             if not isinstance(saved.get(key), kinds):
                 raise UsageError("%s has no valid %r: it is damaged or not ours; start over with --fresh"
                                  % (checkpoint, key))
-        evolution = run_files.load_data_only(saved["evolution"], checkpoint)
     except run_files.CheckpointError as error:
         raise UsageError(str(error)) from None
-    if not isinstance(evolution, Evolution):
-        raise UsageError("%s holds no run state of train.py: start over with --fresh" % checkpoint)
     invocation = {name: getattr(command_settings, name) for name in INVOCATION_SETTINGS}
     try:
         settings = settings_from_checkpoint(saved["settings"], resume=True, **invocation)
-    except TypeError:  # a setting without a default (the game) is missing
-        raise UsageError("%s lacks its settings: start over with --fresh" % checkpoint) from None
+    except TypeError as error:  # a setting without a default (the game) is missing, or one is of another kind
+        raise UsageError("%s does not hold valid settings (%s): start over with --fresh" % (
+            checkpoint, cli.shortened(str(error)))) from None
+    if settings.game != command_settings.game:  # checked before the game is looked up: a game id can name a module
+        raise UsageError("%s holds a run of %s, not of %s: resume it with that game, or start over with --fresh" % (
+            checkpoint, cli.quoted(settings.game),
+            command_settings.game))
     try:
         game = check_values(settings)
     except UsageError as error:
         raise UsageError("%s holds settings this train.py refuses (%s): start over with --fresh" % (checkpoint, error)) from None
-    optimizer = evolution.optimizer
     problems = []
     if settings.run_name != command_settings.run_name:
         problems.append("it holds the run %s, not %s" % (settings.run_name, command_settings.run_name))
-    if not isinstance(optimizer, es.OPTIMIZERS[settings.optimizer].optimizer_class):
-        problems.append("its optimizer is a %s, not -o %s's" % (type(optimizer).__name__, settings.optimizer))
-    elif optimizer.popsize != settings.popsize:
-        problems.append("its population is %d but -n x -t is %d: resume with a layout of that population"
-                        % (optimizer.popsize, settings.popsize))
-    elif len(optimizer.current_param()) != game.param_count:
-        problems.append("it holds %d parameters but %s's network has %d" % (
-            len(optimizer.current_param()), game.name, game.param_count))
-    if evolution.generation != len(saved["history_rows"]):
-        problems.append("it has %d generations but %d history rows" % (evolution.generation, len(saved["history_rows"])))
-    if (evolution.observation_stats is not None) != settings.obs_norm or (
-            settings.obs_norm and evolution.observation_stats.total.shape != (game.input_size,)):
-        problems.append("its observation statistics do not fit the run's settings")
+    try:
+        evolution = Evolution.from_state(settings, game, saved["evolution"])
+    except ValueError as error:  # plain_state.StateMismatch among them
+        problems.append(str(error))
+    else:
+        if evolution.generation != len(saved["history_rows"]):
+            problems.append("it has %d generations but %d history rows" % (
+                evolution.generation, len(saved["history_rows"])))
     if problems:
         raise UsageError("%s cannot be resumed: %s; start over with --fresh" % (checkpoint, "; ".join(problems)))
     return settings, game, evolution, saved
@@ -679,14 +775,44 @@ class Evolution:
         self._state_digest = None
         self._normalization = None
 
-    def __getstate__(self):
-        state = dict(self.__dict__)
-        state["_solutions"] = state["_state_digest"] = state["_normalization"] = None  # taken between generations
-        return state
+    def state(self):
+        """Everything a resume or a resynchronised worker continues from, as plain data (numbers, arrays,
+        lists: es's get_state), taken between generations: a generation asked but not concluded is not in it."""
+        normalization = self.best_eval_normalization
+        return {"optimizer": self.optimizer.get_state(), "popsize": self.optimizer.popsize, "param_count": self.optimizer.num_params,
+                "generation": self.generation, "best_eval_score": self.best_eval_score,
+                "best_eval_params": self.best_eval_params, "best_eval_generation": self.best_eval_generation,
+                "best_eval_normalization": None if normalization is None else {
+                    "mean": normalization.mean, "std": normalization.std},
+                "episode_cap": self.episode_cap,
+                "observation_stats": None if self.observation_stats is None else self.observation_stats.state()}
 
-    def __setstate__(self, state):
-        self.__init__(state["optimizer"])  # attributes added since the checkpoint start at their defaults
-        self.__dict__.update(state)
+    @classmethod
+    def from_state(cls, settings, game, state):
+        """The Evolution `state` holds, taken into one built from the run's own settings (so every option, and
+        everything but numbers, is the settings'). ValueError, saying why, if it does not fit them."""
+        if not isinstance(state, dict):
+            raise ValueError("it holds no run state")
+        for key, expected, what in (("popsize", settings.popsize, "its population is %s but -n x -t is %s"),
+                                    ("param_count", game.param_count, "it holds %s parameters but the network has %s")):
+            if state.get(key) != expected:
+                raise ValueError(what % (state.get(key), expected))
+        evolution = new_evolution(settings, game)
+        evolution.optimizer.set_state(state.get("optimizer"))
+        evolution.generation = _checked(state, "generation", int, minimum=0)
+        evolution.best_eval_score = _checked(state, "best_eval_score", float, optional=True)
+        evolution.best_eval_params = _checked_array(state, "best_eval_params", (game.param_count,), optional=True)
+        evolution.best_eval_generation = _checked(state, "best_eval_generation", int, minimum=0, optional=True)
+        normalization = state.get("best_eval_normalization")
+        evolution.best_eval_normalization = None if normalization is None else model_module().ObservationNormalization(
+            _checked_array(normalization, "mean", (game.input_size,)), _checked_array(normalization, "std", (game.input_size,)))
+        evolution.episode_cap = _checked(state, "episode_cap", int, minimum=-1)
+        stats = state.get("observation_stats")
+        if (stats is None) != (evolution.observation_stats is None):
+            raise ValueError("its observation statistics do not fit the run's --obs_norm")
+        if stats is not None:
+            evolution.observation_stats.set_state(stats)
+        return evolution
 
     def observation_normalization(self):
         """What every rank feeds the policy this generation (fixed until conclude); None: raw observations."""
@@ -740,6 +866,29 @@ class Evolution:
         self.episode_cap = episode_cap
         self.generation += 1
         self._solutions = self._state_digest = self._normalization = None
+
+
+def _checked(state, key, kind, minimum=None, optional=False):
+    """state[key] if it is a `kind` (an int counts as a float) of at least `minimum`; else ValueError."""
+    value = state.get(key) if isinstance(state, dict) else None
+    if value is None and optional:
+        return None
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, kind) or isinstance(value, bool) or (minimum is not None and value < minimum):
+        raise ValueError("its %s is %s" % (key, "missing" if value is None else "not valid"))
+    return value
+
+
+def _checked_array(state, key, shape, optional=False):
+    """state[key] as a float64 array of `shape` with finite values; else ValueError."""
+    value = state.get(key) if isinstance(state, dict) else None
+    if value is None and optional:
+        return None
+    if not (isinstance(value, np.ndarray) and value.shape == shape and value.dtype.kind == "f"
+            and np.isfinite(value).all()):
+        raise ValueError("its %s is %s" % (key, "missing" if value is None else "not %d finite numbers" % shape[0]))
+    return value.astype(np.float64)
 
 
 def optimizer_options(settings):
@@ -803,6 +952,13 @@ class WorkerFailedError(RunEndingError):
     """A worker reported a Failure; the message is its one-line account (rank, game, episode seed)."""
 
 
+def worker_failed(failure):
+    """The WorkerFailedError of a worker's Failure, its traceback put on stdout first: stderr keeps the one line."""
+    if failure.details:
+        print("the traceback of the failure on the worker:\n%s" % failure.details.rstrip("\n"), flush=True)
+    return WorkerFailedError(failure.text)
+
+
 class WorkersBusyError(RunEndingError):
     """Workers told to stop did not, within STOP_GRACE_S: an episode that long, or a hung simulator."""
 
@@ -843,9 +999,11 @@ class JobDispatcher:
         self.last_sent = {rank: time.monotonic() for rank in self.worker_ranks}  # rank: when it was last sent anything
         self.last_look = self.last_scan = time.monotonic()  # when the master last looked, and scanned every clock
         self.master_absent_s = 0.0  # time the master itself was not running (stopped, starved) while waiting
+        # Every evaluation of the mean, in a generation or at the stop, shows its progress from here, as results come.
+        self.evaluation_progress = run_log.EvaluationProgress(mpi_launch.stdout_is_a_terminal())
 
     def start(self, jobs, generation_state):
-        """Hand out `jobs`; `generation_state` (pickled Evolution, before its ask) answers resync requests."""
+        """Hand out `jobs`; `generation_state` (Evolution.state(), before its ask) answers resync requests."""
         self.generation_state = generation_state
         self.handout += 1
         self.started_at = time.monotonic()
@@ -854,6 +1012,7 @@ class JobDispatcher:
         self.ungiven = self.expected = sum(job.count for job in jobs)
         self.results = []
         self.received = 0
+        self.evaluation_progress.start(sum(job.count for job in jobs if job.evaluation))
         self.first_round_share = -(-self.ungiven // len(self.worker_ranks))  # every worker's first batch alike
         for _ in range(JOBS_AHEAD_PER_WORKER):
             for rank in self.worker_ranks:
@@ -884,11 +1043,19 @@ class JobDispatcher:
             if not self.held[rank]:
                 self.last_heard[rank] = self.last_message[rank] = time.monotonic()
             self.held[rank].append((self.handout, job))
+            if job.evaluation:
+                self.evaluation_progress.given()
             self.channel.send(job, rank)
             self.last_sent[rank] = time.monotonic()
 
     def finish(self, interrupted):
         """Every job's Results (a message per batch of candidates), or None if `interrupted()` turned true first."""
+        try:
+            return self._gather(interrupted)
+        finally:
+            self.evaluation_progress.end()  # however the gather ended, before anything else is printed
+
+    def _gather(self, interrupted):
         resyncs_before = self.resyncs
         while self.received < self.expected:
             if not self.waiting and self.poll_pace.unhurried_since is None and not self.channel.sending():
@@ -905,7 +1072,7 @@ class JobDispatcher:
                 continue
             self.last_heard[rank] = self.last_message[rank]
             if isinstance(message, mpi_protocol.Failure):
-                raise WorkerFailedError(message.text)
+                raise worker_failed(message)
             if isinstance(message, mpi_protocol.Ready):
                 continue
             if isinstance(message, mpi_protocol.ResyncRequest):
@@ -917,6 +1084,8 @@ class JobDispatcher:
                 self.results.append(message)
                 self.received += len(message.episode_rewards)
                 self.candidate_s[message.evaluation] = message.rollout_s / max(1, len(message.episode_rewards))
+                if message.evaluation:
+                    self.evaluation_progress.add(len(message.episode_rewards))
             self._give(rank)
         self.last_gather_s = time.monotonic() - self.started_at
         if self.resyncs == resyncs_before:
@@ -952,6 +1121,7 @@ class JobDispatcher:
         if now - self.last_scan < SILENCE_CHECK_S:
             return
         self.last_scan = now
+        self.evaluation_progress.tick()  # the time left counts down between an evaluation's results too
         for rank, sent_at in self.last_sent.items():  # a worker waiting for the others hears it is not forgotten
             if now - sent_at > mpi_protocol.HEARTBEAT_S and not self.unreachable(rank, now):
                 self.channel.send(mpi_protocol.Heartbeat(), rank)
@@ -1088,17 +1258,20 @@ class RunRecord:
         self.row_texts = {"history": [], "evaluations": []}  # (row, its positional JSON) of the rows made JSON so far
         self.best_written = None  # (score, generation) of the .best.json on disk
         self.current_written = None  # the generation of the NAME.json on disk
-        self.saved_evolution = None  # the pickled Evolution of the last save
+        self.saved_evolution = None  # Evolution.state() of the last save
         self.saved_generations = 0  # generations the checkpoint on disk holds
         self.resumed_at = []  # the generation each resume (by hand or --restarts) started from
         self.synced_at = -math.inf  # when the journal and checkpoint were last synced to disk
-        self.aside_directory = os.path.join(settings.log_dir, settings.run_name + ".replaced")  # --fresh
+        self.aside_directory = run_files.aside_path(settings.log_dir, settings.run_name)  # --fresh
+        # Rows are appended through one descriptor, so a link put at the journal's path is never written through.
+        self.journal = run_files.LineAppender(self.paths["journal"])
         self.versions = package_versions()
         self._as_dicts = (None, None, None)  # (the Settings, it as a dict, the game as a dict)
 
     def replaceable_places(self):
         """Every file the run writes, each with its name in the directory --fresh sets the old ones aside in."""
-        places = {path: os.path.basename(path) for path in self.paths.values()}
+        places = {path: os.path.basename(path) for path in list(self.paths.values()) + [
+            legacy_checkpoint_path(self.settings)]}
         places.update(run_log.sink_paths(self.settings))
         return places
 
@@ -1165,7 +1338,7 @@ class RunRecord:
                "best_eval_score": None if best is None else best[0],
                "best_eval_generation": None if best is None else best[2], "at_stop": at_stop}
         self.evaluation_rows.append(row)
-        run_files.append_line(self.paths["journal"], run_files.json_line({"evaluation": row}))
+        self.journal.append(run_files.json_line({"evaluation": row}))
         for sink in self.sinks:
             sink.add_evaluation(row)
 
@@ -1185,7 +1358,7 @@ class RunRecord:
                "worker_busy": summary.rollout_s / (summary.num_workers * max(summary.duration_s, 1e-9)),
                "train_steps": summary.train_steps, "train_steps_total": summary.train_steps_total}
         self.history_rows.append(row)
-        run_files.append_line(self.paths["journal"], run_files.json_line({"generation": row}))
+        self.journal.append(run_files.json_line({"generation": row}))
         for sink in self.sinks:
             sink.add_generation(row)
 
@@ -1201,14 +1374,17 @@ class RunRecord:
         self._add_evaluation(evolution.generation, elapsed_s, eval_rewards, evolution, at_stop=True)
 
     def rewrite_journal(self):
-        """The journal made exactly the rows the run has (a resumed run drops any a kill left past its checkpoint)."""
+        """The journal made exactly the rows the run has (a resumed run drops any a kill left past its checkpoint),
+        and opened for the rows to come: the rename put a new file at its path."""
+        self.journal.close()
         run_files.write_json_lines(self.paths["journal"], [{"evaluation": row} for row in self.evaluation_rows] +
                                    [{"generation": row} for row in self.history_rows])
+        self.journal.reopen()
 
-    def save(self, evolution, evolution_pickle, elapsed_s):
+    def save(self, evolution, evolution_state, elapsed_s):
         """Checkpoint first: with the journal's rows (appended as they came) it alone restores a run, and
         every JSON can be rebuilt from them. Its size does not grow with the run's length."""
-        self.saved_evolution = evolution_pickle
+        self.saved_evolution = evolution_state
         # A kill loses nothing written; a power cut may lose what was not synced: the journal and the checkpoint
         # are synced (in that order) once a second, not every generation, whose own cost may be milliseconds.
         sync = time.monotonic() - self.synced_at >= SYNC_INTERVAL_S
@@ -1216,7 +1392,7 @@ class RunRecord:
             run_files.sync_file(self.paths["journal"])
             self.synced_at = time.monotonic()
         run_files.write_checkpoint(self.paths["checkpoint"], sync=sync, checkpoint={
-            "settings": self.settings_and_game_dicts()[0], "evolution": evolution_pickle,
+            "settings": self.settings_and_game_dicts()[0], "evolution": evolution_state,
             "rows": {"history": len(self.history_rows), "evaluations": len(self.evaluation_rows)},
             "elapsed_s": elapsed_s, "best_at_stop": self.best_at_stop, "resumed_at": self.resumed_at})
         self.saved_generations = evolution.generation
@@ -1329,7 +1505,7 @@ def run_master(channel, settings, game, names_given=frozenset(), hosts=None):
         record.rewrite_journal()  # the rows the run has, none past its checkpoint (none at all for a new run)
 
     worker_ranks = range(1, channel.size)
-    channel.send_to_each(mpi_protocol.Start(settings, evolution), worker_ranks)
+    channel.send_to_each(mpi_protocol.Start(settings, evolution.state()), worker_ranks)
     print("%s: %s, %d parameters, population %d, %d workers, %d episode(s) per fitness, logs in %s"
           % (settings.run_name, settings.optimizer, game.param_count, settings.popsize,
              len(worker_ranks), settings.num_episode, settings.log_dir), flush=True)
@@ -1374,6 +1550,7 @@ def run_master(channel, settings, game, names_given=frozenset(), hosts=None):
             print("stopped: %s before any generation completed" % reason, flush=True)
     finally:
         record.close_sinks()
+        record.journal.close()
     if unreachable:
         # No handshake with a rank that cannot hear it (and a send to it may crash this process): the job ends here.
         print("error: %s silent for %.0f s or more, so the job is ended rather than stopped: everything is saved; "
@@ -1402,7 +1579,7 @@ def run_generations(channel, settings, record, evolution, dispatcher, interrupte
         generation_started_at = time.monotonic()
         # The state between generations, before this generation's ask: the checkpoint of the
         # last generation and the answer to a worker whose replica disagrees.
-        generation_state = pickle.dumps(evolution, protocol=pickle.HIGHEST_PROTOCOL)
+        generation_state = evolution.state()
         ask_started_at = time.monotonic()
         evolution.candidates()
         ask_s = time.monotonic() - ask_started_at
@@ -1438,19 +1615,18 @@ def run_generations(channel, settings, record, evolution, dispatcher, interrupte
             optimizer_s=finished_at - optimizer_started_at + ask_s, sync_s=sync_s, num_workers=len(worker_ranks))
         reason = stop_reason(settings, evolution, eval_score, time.monotonic() - started_at, record.train_steps_total)
     if pending_summary is not None:
-        finish_generation(record, evolution, pickle.dumps(evolution, protocol=pickle.HIGHEST_PROTOCOL),
+        finish_generation(record, evolution, evolution.state(),
                           pending_summary, started_at)
     return reason
 
 
-def finish_generation(record, evolution, evolution_pickle, summary, started_at):
-    """Record and checkpoint a concluded generation; `evolution_pickle` is its state before the next ask."""
+def finish_generation(record, evolution, evolution_state, summary, started_at):
+    """Record and checkpoint a concluded generation; `evolution_state` is its state before the next ask."""
     elapsed_s = record.elapsed_before_s + time.monotonic() - started_at
     with log_writes(record):
         record.add(summary, evolution, elapsed_s)
-        record.save(evolution, evolution_pickle, elapsed_s)
-    if os.path.isdir(record.aside_directory):  # --fresh: the new run is on disk, the old one can go
-        shutil.rmtree(record.aside_directory, ignore_errors=True)
+        record.save(evolution, evolution_state, elapsed_s)
+    run_files.remove_aside(record.aside_directory)  # --fresh: the new run is on disk, the old one can go
 
 
 class LogWriteError(RunEndingError):
@@ -1511,15 +1687,16 @@ def run_worker(channel):
         channel.send(mpi_protocol.Stop("stopped"), mpi_protocol.MASTER_RANK)
         channel.flush()
         return 0
-    settings, evolution = start.settings, start.evolution
-    if os.environ.get(PERTURB_REPLICA_VARIABLE) == str(channel.rank):  # fault injection for the tests
-        evolution.optimizer.set_mu(evolution.optimizer.current_param() + 1e-9)
+    settings = start.settings
     with config.silenced_stdout(descriptors=(2,)):  # pybullet's build-time banner, once per rank
         import model
 
         game = game_of(settings)
         policy = model.make_model(game)
         env = model.make_env(game)
+    evolution = Evolution.from_state(settings, game, start.evolution_state)
+    if os.environ.get(PERTURB_REPLICA_VARIABLE) == str(channel.rank):  # fault injection for the tests
+        evolution.optimizer.set_mu(evolution.optimizer.current_param() + 1e-9)
     channel.send(mpi_protocol.Ready(), mpi_protocol.MASTER_RANK)
     inbox = collections.deque()
     concluded_at = None  # when the last Conclude arrived, until the next job starts
@@ -1533,9 +1710,18 @@ def run_worker(channel):
             mpi_launch.ending_on_purpose()
             os._exit(1)
 
+    looked_at = [time.monotonic()]  # when heartbeat last looked for a Stop
+
     def heartbeat():
-        if time.monotonic() - channel.last_sent_at > mpi_protocol.HEARTBEAT_S:
+        """After every env step: say this rank is alive, and give up the job once a Stop has come."""
+        now = time.monotonic()
+        if now - channel.last_sent_at > mpi_protocol.HEARTBEAT_S:
             channel.send(mpi_protocol.Heartbeat(), mpi_protocol.MASTER_RANK)
+        if now - looked_at[0] > STOP_LOOK_S:  # a slow env's episode may last minutes: a stop must not wait for it
+            looked_at[0] = now
+            take_from_master(channel, inbox)
+            if any(isinstance(message, mpi_protocol.Stop) for message in inbox):
+                raise StopArrived()
 
     def next_message():
         # Everything that has arrived first, so a Stop behind queued jobs is seen before they run.
@@ -1553,13 +1739,16 @@ def run_worker(channel):
                                message.observation_stats)
             continue
         if evolution.state_digest() != message.state_digest:
-            resynchronised = resynchronise(channel, message, inbox, check_master_heard)
+            resynchronised = resynchronise(channel, settings, game, message, inbox, check_master_heard)
             if resynchronised is None:
                 break  # the master stopped the run meanwhile
             evolution = resynchronised
         setup_s = 0.0 if concluded_at is None else time.perf_counter() - concluded_at
         concluded_at = None
-        result = run_job(channel.rank, settings, game, evolution, policy, env, message, setup_s, heartbeat)
+        try:
+            result = run_job(channel.rank, settings, game, evolution, policy, env, message, setup_s, heartbeat)
+        except StopArrived:
+            break  # the master drops results once it has said stop: the episode is left unfinished
         channel.send(result, mpi_protocol.MASTER_RANK)
     env.close()
     channel.send(mpi_protocol.Stop("stopped"), mpi_protocol.MASTER_RANK)
@@ -1577,7 +1766,7 @@ def take_from_master(channel, inbox):
         arrived = channel.poll(mpi_protocol.MASTER_RANK)
 
 
-def resynchronise(channel, job, inbox, check_master_heard):
+def resynchronise(channel, settings, game, job, inbox, check_master_heard):
     """The master's replica for `job`'s generation, or None if the run stops first (the Stop stays in `inbox`
     for the worker's loop). Jobs that arrive meanwhile wait in `inbox` behind it."""
     time.sleep(float(os.environ.get(RESYNC_DELAY_VARIABLE) or 0))  # fault injection for the tests
@@ -1592,7 +1781,7 @@ def resynchronise(channel, job, inbox, check_master_heard):
     if isinstance(message, mpi_protocol.Stop):
         return None
     inbox.remove(message)
-    evolution = pickle.loads(message.evolution_pickle)
+    evolution = Evolution.from_state(settings, game, message.evolution_state)
     if evolution.state_digest() != job.state_digest:
         raise RuntimeError("rank %d cannot reproduce the master's candidates of generation %d even from its state"
                            % (channel.rank, job.generation))
@@ -1603,7 +1792,8 @@ def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbea
     """The episodes of a job's candidates, one after another. Training episodes gather observation
     statistics and score the shaped reward (--remove_alive_bonus, --fall_penalty, --progress_weight,
     capped at --train_max_steps); evaluations score the env's own reward over its whole episode.
-    `heartbeat` is called after every step (it tells the master this rank is alive)."""
+    `heartbeat` is called after every step (it tells the master this rank is alive, and raises StopArrived once the
+    master has said stop)."""
     import model
 
     started_at = time.perf_counter()
@@ -1626,6 +1816,8 @@ def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbea
                 policy, env, num_episode=job.num_episode, seed=candidate_seed(settings, job, index),
                 train_mode=training, max_len=max_len, observation_stats=observation_stats, step_callback=heartbeat,
                 **shaping)
+        except StopArrived:
+            raise  # no failure of the candidate: the worker's heartbeat saw the master's Stop
         except model.NonFiniteError:
             # A candidate that drives the physics to NaN is a bad candidate, not a broken run: it ranks last.
             episode_rewards, episode_steps, observation_stats = [math.nan] * job.num_episode, [0], None
@@ -1669,6 +1861,10 @@ def training_max_steps(settings, generation):
 
 class RolloutError(RuntimeError):
     """An environment or policy failed on a worker; the message names rank, game and seed."""
+
+
+class StopArrived(Exception):
+    """Raised between two env steps of a worker's job when the master's Stop is in its inbox: the job is given up."""
 
 
 def describe_job(settings, job):
@@ -1727,7 +1923,7 @@ def main(argv=None):
                 print("error: %s; %s" % (why, saved_and_next(paths, argv, script, saved)), file=sys.stderr, flush=True)
             return status
     except (UsageError, mpi_launch.LaunchError) as error:
-        print("error: %s" % error, file=sys.stderr)
+        print("error: %s" % cli.shortened(str(error)), file=sys.stderr)  # bounded, whatever a message quoted
         return 2
     except KeyboardInterrupt:
         print("stopped: interrupted while starting, before any generation", file=sys.stderr)
@@ -1762,7 +1958,7 @@ def run_rank(argv):
             stop_workers(channel, "usage error")
             return int(exit_request.code or 0)
         except UsageError as error:
-            print("error: %s" % error, file=sys.stderr, flush=True)
+            print("error: %s" % cli.shortened(str(error)), file=sys.stderr, flush=True)
             stop_workers(channel, "usage error")
             return 2
         if channel.size < 2:
@@ -1775,7 +1971,7 @@ def run_rank(argv):
         if channel.rank != mpi_protocol.MASTER_RANK:
             report_failure(channel, error)
         elif isinstance(error, RunEndingError):
-            print("error: %s" % error, file=sys.stderr)
+            print("error: %s" % cli.shortened(str(error)), file=sys.stderr)
         else:
             print("error: rank %d of %d crashed:" % (channel.rank, channel.size), file=sys.stderr)
             traceback.print_exc(file=sys.stderr)
@@ -1787,8 +1983,8 @@ def run_rank(argv):
 def stop_workers(channel, reason, grace_s=STOP_GRACE_S):
     """Tell every worker to stop and wait until each has: a rank that exits early makes mpiexec kill the rest.
 
-    A worker sees the Stop when its current episode ends; one that is still busy after `grace_s`
-    ends the job (WorkersBusyError), since all that matters is already saved.
+    A worker sees the Stop between two steps of its episode (STOP_LOOK_S); one whose env is stuck inside a step
+    for `grace_s` ends the job (WorkersBusyError), since all that matters is already saved.
     """
     worker_ranks = set(range(1, channel.size))
     channel.send_to_each(mpi_protocol.Stop(reason), sorted(worker_ranks))
@@ -1803,7 +1999,7 @@ def stop_workers(channel, reason, grace_s=STOP_GRACE_S):
     while worker_ranks:
         rank, message = mpi_protocol.wait_for(channel.poll, check_deadline)
         if isinstance(message, mpi_protocol.Failure):
-            raise WorkerFailedError(message.text)
+            raise worker_failed(message)
         if isinstance(message, mpi_protocol.Stop):  # results still in flight are dropped
             worker_ranks.discard(rank)
     channel.flush()
@@ -1812,22 +2008,21 @@ def stop_workers(channel, reason, grace_s=STOP_GRACE_S):
 def report_failure(channel, error):
     """On a worker: tell the master why this rank cannot go on, and let it end the job.
 
-    The master ends it once the generation it may be saving is on disk; if it has not within
-    FAILURE_GRACE_S (it is gone, or stuck), this rank ends it.
+    The master ends it once the generation it may be saving is on disk, the traceback on its stdout and the one
+    line on stderr; if it has not within FAILURE_GRACE_S (it is gone, or stuck), this rank ends it, saying both.
     """
     if isinstance(error, RolloutError):
         text = str(error)
     else:
         text = "rank %d of %d crashed: %s: %s" % (channel.rank, channel.size, type(error).__name__, error)
-    traceback.print_exc(file=sys.stderr)
-    sys.stderr.flush()
-    channel.send(mpi_protocol.Failure(text), mpi_protocol.MASTER_RANK)
+    details = traceback.format_exc()
+    channel.send(mpi_protocol.Failure(text, details), mpi_protocol.MASTER_RANK)
     time.sleep(FAILURE_GRACE_S)
-    print("error: %s" % text, file=sys.stderr, flush=True)
+    print("%serror: %s" % (details, text), file=sys.stderr, flush=True)  # no master to show the traceback: here
     channel.abort(1)
 
 
 if __name__ == "__main__":
-    import train  # run as the module `train`, so pickled checkpoints name train.Evolution, not __main__
+    import train  # run as the module `train`, so the classes in MPI messages have one name in every process
 
     sys.exit(train.main())

@@ -85,8 +85,26 @@ class SlowSteps(StepCountingEnv):
         return np.zeros(2, np.float32), float(action[0]), self.steps >= self.length, False, {}
 
 
+class LongEpisodes(StepCountingEnv):
+    """A slow simulator with long episodes, as bullet_minitaur's: each step sleeps STEP_S (no CPU) and an episode
+    lasts `episode_steps` steps (20 s or more by default, 3 s as MediumEpisodes-v0), unless --train_max_steps caps
+    it."""
+
+    STEP_S = 0.005
+
+    def __init__(self, episode_steps=4000):
+        self.episode_steps = episode_steps
+
+    def step(self, action):
+        self.steps += 1
+        time.sleep(self.STEP_S)
+        return np.zeros(2, np.float32), float(action[0]), self.steps >= self.episode_steps, False, {}
+
+
 gymnasium.register(id="BrokenAfterSteps-v0", entry_point=BrokenAfterSteps, max_episode_steps=100)
 gymnasium.register(id="HangsInStep-v0", entry_point=HangsInStep, max_episode_steps=100)
 gymnasium.register(id="FailsInTheSecondGeneration-v0", entry_point=FailsInTheSecondGeneration)
 gymnasium.register(id="NaNRewardSometimes-v0", entry_point=NaNRewardSometimes)
 gymnasium.register(id="SlowSteps-v0", entry_point=SlowSteps)
+gymnasium.register(id="LongEpisodes-v0", entry_point=LongEpisodes)
+gymnasium.register(id="MediumEpisodes-v0", entry_point=LongEpisodes, kwargs={"episode_steps": 600})

@@ -1,6 +1,7 @@
 """Tests of es.py: every optimizer solves a sphere, restores bit-identically, is seeded, survives
 bad fitness, rebuilds candidates by index, moves with set_mu and decays weights."""
 
+import json
 import os
 import pickle
 import warnings
@@ -9,6 +10,8 @@ import numpy as np
 import pytest
 
 import es
+import plain_state
+import run_files
 
 OPTIMUM = 3.0
 NUM_PARAMS = 10
@@ -24,6 +27,10 @@ def population_fitness(solutions):
 
 
 # Small, fast configurations; every one is a different code path worth covering.
+STATE_FACTORIES = {  # pycma's mirrored sampling below a population of 6, and its diagonal covariance
+    "cma_tiny": lambda seed=1, **kw: es.CMAES(NUM_PARAMS, sigma_init=1.0, popsize=2, weight_decay=0.0, seed=seed),
+    "cma_diagonal": lambda seed=1, **kw: es.CMAES(NUM_PARAMS, sigma_init=1.0, popsize=8, diagonal=True, seed=seed),
+}
 FACTORIES = {
     "cma": lambda seed=1, **kw: es.CMAES(NUM_PARAMS, sigma_init=1.0, popsize=16, weight_decay=0.0,
                                          seed=seed, **kw),
@@ -109,32 +116,64 @@ def assert_same_future(first, second, num_generations=4):
         assert np.array_equal(first.current_param(), second.current_param())
 
 
-@pytest.mark.parametrize("name", sorted(FACTORIES))
-def test_pickle_and_state_restore_continue_bit_identically(name):
-    solver = run_generations(FACTORIES[name](), 5)
-    pickled = pickle.loads(pickle.dumps(solver))
-    from_state = es.restore(pickle.loads(pickle.dumps(solver.get_state())))
-    into_existing = FACTORIES[name](seed=99)
-    into_existing.set_state(solver.get_state())
-    for twin in (pickled, from_state, into_existing):
-        assert type(twin) is type(solver)
+def through_a_file(state, tmp_path):
+    """`state` written as a checkpoint's data and read back (no pickle: JSON and raw arrays)."""
+    path = str(tmp_path / "state.ckpt")
+    run_files.write_checkpoint(path, {"optimizer": state}, sync=False)
+    return run_files.read_checkpoint(path)["optimizer"]
+
+
+@pytest.mark.parametrize("name", sorted(FACTORIES) + ["cma_tiny", "cma_diagonal"])
+def test_a_state_taken_into_a_twin_continues_bit_identically(name, tmp_path):
+    factory = STATE_FACTORIES.get(name) or FACTORIES[name]
+    solver = run_generations(factory(), 5)
     snapshot = solver.get_state()
-    assert_same_future(solver, pickled)
+    into_twin = factory(seed=1)
+    into_twin.set_state(through_a_file(snapshot, tmp_path))
+    into_other_seed = factory(seed=99)  # everything the seed made is in the state
+    into_other_seed.set_state(snapshot)
+    assert_same_future(solver, into_twin)
     solver.set_state(snapshot)
-    assert_same_future(solver, from_state)
-    solver.set_state(snapshot)
-    assert_same_future(solver, into_existing)
+    assert_same_future(solver, into_other_seed)
+    assert not np.array_equal(factory(seed=1).ask(), into_twin.ask())  # the state moved it past a fresh start
 
 
 @pytest.mark.parametrize("name", sorted(FACTORIES))
 def test_restore_between_ask_and_tell(name):
     solver = run_generations(FACTORIES[name](), 3)
     solutions = solver.ask()
-    twin = pickle.loads(pickle.dumps(solver))
+    twin = FACTORIES[name]()
+    twin.set_state(solver.get_state())
     fitness = population_fitness(solutions)
     solver.tell(fitness)
     twin.tell(fitness)
     assert_same_future(solver, twin)
+
+
+def test_a_state_holds_no_code_and_none_of_pycmas_options():
+    solver = run_generations(FACTORIES["cma"](), 2)
+    state = solver.get_state()
+    text = json.dumps(state, default=lambda value: value.tolist())  # arrays aside, plain JSON
+    assert "signals_filename" not in text and "outcmaes" not in text  # pycma's options and its logger's paths
+
+    def strings(node):
+        if isinstance(node, str):
+            yield node
+        elif isinstance(node, dict):
+            for key, item in node.items():
+                for value in ([value for _, value in item] if key == "dict" else [item]):  # a dict's keys are data
+                    yield from strings(value)
+        elif isinstance(node, list):
+            for item in node:
+                yield from strings(item)
+
+    assert set(strings(state["state"])) == {"PCG64"}  # the only text a state holds: its generator's kind
+    with pytest.raises(plain_state.StateMismatch):
+        FACTORIES["pepg"]().set_state(solver.get_state())
+    hostile = solver.get_state()
+    hostile["state"]["object"]["ask"] = 1  # shadowing a method is refused, not taken
+    with pytest.raises(plain_state.StateMismatch, match="'ask'"):
+        FACTORIES["cma"]().set_state(hostile)
 
 
 @pytest.mark.parametrize("name", sorted(FACTORIES))
@@ -401,7 +440,7 @@ def test_tell_checks_its_input():
     solver.ask()
     with pytest.raises(ValueError, match="4 fitness values"):
         solver.tell(np.zeros(3))
-    with pytest.raises(ValueError, match="state is for"):
+    with pytest.raises(ValueError, match="for 'OpenES', not for a PEPG"):
         es.PEPG(3, popsize=4).set_state(solver.get_state())
 
 

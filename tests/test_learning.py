@@ -159,8 +159,9 @@ def test_clipup_optimizers_climb_a_quadratic_and_restore_exactly(optimizer):
     start = np.sum((solver.current_param() - target) ** 2)
     for generation in range(150):
         if generation == 75:
-            solver = pickle.loads(pickle.dumps(solver))
-            copy = es.restore(solver.get_state())
+            copy = es.make_optimizer(optimizer, 20, 16, sigma_init=0.1, seed=4, update_rule="clipup",
+                                     learning_rate=0.05, learning_rate_limit=0.05, weight_decay=0.0)
+            copy.set_state(solver.get_state())
         candidates = solver.ask()
         fitness = -np.sum((candidates - target) ** 2, axis=1)
         solver.tell(fitness)

@@ -1,7 +1,6 @@
-"""No run lost, no code run: the lock, checkpoints that hold only data, --fresh, a full disk, a stopped master."""
+"""No run lost: the lock, --fresh, a full disk, a stopped master (checkpoints: test_checkpoint.py)."""
 
 import os
-import pickle
 import signal
 import subprocess
 import time
@@ -54,7 +53,7 @@ def saved_run(tmp_path_factory):
     """A finished 2-generation run: its log dir and its checkpoint's contents."""
     log_dir = tmp_path_factory.mktemp("saved")
     run_train(QUICK + ["--generations", "2"], log_dir)
-    return log_dir, run_files.read_checkpoint(str(log_dir / (NAME + ".state.pkl")))
+    return log_dir, run_files.read_checkpoint(str(log_dir / (NAME + ".ckpt")))
 
 
 def test_the_launcher_counts_the_generations_of_the_mean_file_it_names(tmp_path, saved_run):
@@ -65,7 +64,7 @@ def test_the_launcher_counts_the_generations_of_the_mean_file_it_names(tmp_path,
     saved_dir, _ = saved_run
     current = str(saved_dir / (NAME + ".json"))
     assert mpi_launch.generations_in_mean_file(current) == mpi_launch.saved_generations(
-        str(saved_dir / (NAME + ".state.pkl"))) == 2
+        str(saved_dir / (NAME + ".ckpt"))) == 2
     behind = load(saved_dir, NAME, ".json")
     behind["generation"] = 1
     run_files.write_json(str(tmp_path / "behind.json"), behind)
@@ -73,88 +72,6 @@ def test_the_launcher_counts_the_generations_of_the_mean_file_it_names(tmp_path,
     (tmp_path / "torn.json").write_bytes(open(current, "rb").read()[:100])
     assert mpi_launch.generations_in_mean_file(str(tmp_path / "torn.json")) is None
     assert mpi_launch.generations_in_mean_file(str(tmp_path / "missing.json")) is None
-
-
-class CreatesAFile:
-    """What a hostile checkpoint would hold: unpickling it opens (creates) a file."""
-
-    def __init__(self, path):
-        self.path = path
-
-    def __reduce__(self):
-        return open, (self.path, "w")
-
-
-def resume_with(tmp_path, checkpoint_bytes, saved_dir):
-    """`--resume` of a copy of the saved run in `saved_dir` whose checkpoint is `checkpoint_bytes`."""
-    (tmp_path / (NAME + ".rows.jsonl")).write_bytes((saved_dir / (NAME + ".rows.jsonl")).read_bytes())
-    (tmp_path / (NAME + ".state.pkl")).write_bytes(checkpoint_bytes)
-    return run_train(QUICK + ["--resume", "--generations", "4"], tmp_path, expect_status=None, timeout=60)
-
-
-def signed(checkpoint):
-    """A checkpoint file as write_checkpoint makes it, checksum included."""
-    payload = pickle.dumps(checkpoint, protocol=pickle.HIGHEST_PROTOCOL)
-    import hashlib
-    return run_files.CHECKPOINT_HEADER + hashlib.blake2b(payload, digest_size=16).hexdigest().encode() + b"\n" + payload
-
-
-def test_a_checkpoint_that_would_run_code_is_refused_and_runs_nothing(tmp_path, saved_run):
-    log_dir, checkpoint = saved_run
-    victim = tmp_path / "created-by-the-checkpoint"
-    for hostile in (dict(checkpoint, extra=CreatesAFile(str(victim))),
-                    dict(checkpoint, evolution=pickle.dumps(CreatesAFile(str(victim)))),
-                    dict(checkpoint, rows={"history": CreatesAFile(str(victim))})):
-        completed = resume_with(tmp_path, signed(hostile), log_dir)
-        assert_one_line_usage_error(completed, "refused")
-        assert not victim.exists()
-
-
-def test_every_damaged_checkpoint_is_refused_in_one_line_before_any_rank_starts(tmp_path, saved_run):
-    log_dir, checkpoint = saved_run
-    original = (log_dir / (NAME + ".state.pkl")).read_bytes()
-    evolution = run_files.load_data_only(checkpoint["evolution"], "test")
-    evolution.optimizer.popsize = 4
-    flipped = bytearray(original)
-    flipped[len(flipped) // 2] ^= 0x01
-    cases = {
-        "one byte flipped": (bytes(flipped), "checksum"),
-        "truncated": (original[:len(original) // 2], "checksum"),
-        "empty": (b"", "not a checkpoint"),
-        "not a pickle": (b"hello\n", "not a checkpoint"),
-        "a key missing": (signed({key: value for key, value in checkpoint.items() if key != "rows"}), "row counts"),
-        "more rows than the journal": (signed(dict(checkpoint, rows={"history": 5, "evaluations": 1})),
-                                       "holds 2 generation and 1 evaluation rows but the checkpoint has 5"),
-        "another population": (signed(dict(checkpoint, evolution=pickle.dumps(evolution))), "population is 4"),
-        "refused settings": (signed(dict(checkpoint, settings=dict(checkpoint["settings"], eval_episodes=-1))),
-                             "--eval_episodes"),
-        "a game that does not exist": (signed(dict(checkpoint, settings=dict(checkpoint["settings"], game="nope"))),
-                                       "nope"),
-        "a list": (signed([1, 2, 3]), "not a checkpoint"),
-    }
-    for case, (data, fragment) in cases.items():
-        completed = resume_with(tmp_path, data, log_dir)
-        assert_one_line_usage_error(completed, fragment)
-        assert "ranks per host" not in completed.stdout, case  # refused by the launcher, before mpiexec
-    fifo = tmp_path / (NAME + ".state.pkl")
-    fifo.unlink()
-    os.mkfifo(fifo)
-    assert_one_line_usage_error(run_train(QUICK + ["--resume"], tmp_path, expect_status=None, timeout=30),
-                                "not a regular file")
-
-
-def test_a_checkpoint_from_before_the_checksum_still_resumes(tmp_path, saved_run):
-    log_dir, checkpoint = saved_run
-    for suffix in (".json", ".hist.json", ".log.json", ".best.json"):
-        (tmp_path / (NAME + suffix)).write_bytes((log_dir / (NAME + suffix)).read_bytes())
-    # A checkpoint as they were: no checksum, and the rows inside, as positional lists.
-    history = load(log_dir, NAME, ".hist.json")["rows"]
-    evaluations = load(log_dir, NAME, ".log.json")
-    old = {key: value for key, value in checkpoint.items() if key != "rows"}
-    old.update(history_rows=history, evaluation_rows=[row[:-1] for row in evaluations["rows"]])  # no at_stop then
-    completed = resume_with(tmp_path, pickle.dumps(old, protocol=pickle.HIGHEST_PROTOCOL), log_dir)
-    assert completed.returncode == 0, completed.stdout + completed.stderr
-    assert [row[0] for row in load(tmp_path, NAME, ".hist.json")["rows"]] == [0, 1, 2, 3]
 
 
 def test_fresh_keeps_the_old_run_aside_until_the_new_one_has_a_generation(tmp_path):

@@ -109,7 +109,7 @@ def test_cli_reports_a_bad_run_in_one_line(case, workspace, tmp_path):
 def test_find_run_accepts_a_prefix_any_run_file_a_name_or_a_directory(workspace, monkeypatch):
     log_dir = str(workspace / "log")
     prefix = os.path.join(log_dir, RUN_NAME)
-    for suffix in ("", ".hist.json", ".log.json", ".json", ".best.json", ".state.pkl"):
+    for suffix in ("", ".hist.json", ".log.json", ".json", ".best.json", ".ckpt"):
         assert plot_progress.find_run(prefix + suffix) == prefix, suffix
     assert plot_progress.find_run(log_dir) == prefix
     assert plot_progress.find_run(RUN_NAME, log_dir) == prefix

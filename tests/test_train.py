@@ -385,8 +385,8 @@ def test_usage_errors_are_one_line_with_status_2(tmp_path, args, message):
 
 
 def test_a_corrupt_checkpoint_is_refused_in_one_line(tmp_path):
-    with open(os.path.join(tmp_path, "%s.cma.1.32.state.pkl" % GAME), "wb") as stream:
-        stream.write(b"not a pickle at all")
+    with open(os.path.join(tmp_path, "%s.cma.1.32.ckpt" % GAME), "wb") as stream:
+        stream.write(b"not a checkpoint at all")
     completed = run_train([GAME, "-n", "2", "-t", "16", "--resume"], tmp_path, expect_status=2, timeout=60)
     assert "is not a checkpoint of train.py" in completed.stderr and "--fresh" in completed.stderr
     assert "Traceback" not in completed.stderr and len(completed.stderr.strip().splitlines()) == 1

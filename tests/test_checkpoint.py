@@ -1,0 +1,202 @@
+"""Checkpoints hold only data: nothing in one can run, every damaged or foreign one is refused in one line
+before any rank starts, the old pickle format is refused and converted only when asked, and a resumed run is
+the uninterrupted one for every optimizer and layout."""
+
+import copy
+import hashlib
+import os
+import pickle
+import subprocess
+import sys
+
+import pytest
+
+import run_files
+from conftest import ROOT, assert_one_line_usage_error, comparable, load, run_train
+
+GAME = "cartpole_swingup"
+QUICK = [GAME, "-n", "2", "-t", "4", "-e", "1", "--eval_episodes", "2", "--sigma_init", "0.5"]
+NAME = "cartpole_swingup.cma.1.8"
+REFUSAL_LIMIT = 1000  # characters: a refusal quotes at most a few hundred of what it refused
+
+
+@pytest.fixture(scope="module")
+def saved_run(tmp_path_factory):
+    """A finished 2-generation run and the same run for 4 generations: their log dirs and the first's checkpoint."""
+    log_dir, straight = tmp_path_factory.mktemp("saved"), tmp_path_factory.mktemp("straight")
+    run_train(QUICK + ["--generations", "2"], log_dir)
+    run_train(QUICK + ["--generations", "4"], straight)
+    return log_dir, run_files.read_checkpoint(str(log_dir / (NAME + ".ckpt"))), straight
+
+
+def resume_with(tmp_path, data, saved_dir, file_name=NAME + ".ckpt"):
+    """`--resume` of a copy of the saved run in `saved_dir` whose checkpoint file `file_name` holds `data`."""
+    (tmp_path / (NAME + ".rows.jsonl")).write_bytes((saved_dir / (NAME + ".rows.jsonl")).read_bytes())
+    (tmp_path / file_name).write_bytes(data)
+    return run_train(QUICK + ["--resume", "--generations", "4"], tmp_path, expect_status=None, timeout=60)
+
+
+def assert_refused_before_any_rank(completed, *fragments):
+    assert_one_line_usage_error(completed, *fragments)
+    assert len(completed.stderr) < REFUSAL_LIMIT, completed.stderr[:2000]
+    assert "ranks per host" not in completed.stdout  # refused by the launcher, before mpiexec
+
+
+class RunsAShellCommand:
+    """What a hostile pickle holds: unpickling it runs `touch VICTIM`."""
+
+    def __init__(self, victim):
+        self.victim = victim
+
+    def __reduce__(self):
+        return os.system, ("touch %s" % self.victim,)
+
+
+def legacy_bytes(checkpoint):
+    """A checkpoint in train.py's old format: a checksum line, then a pickle."""
+    payload = pickle.dumps(checkpoint, protocol=pickle.HIGHEST_PROTOCOL)
+    return run_files.LEGACY_CHECKPOINT_HEADER + hashlib.blake2b(payload, digest_size=16).hexdigest().encode() + \
+        b"\n" + payload
+
+
+def test_a_pickle_that_runs_a_command_is_refused_everywhere_and_runs_nothing(tmp_path, saved_run):
+    log_dir, checkpoint, _ = saved_run
+    victim = tmp_path / "created-by-the-checkpoint"
+    payload = RunsAShellCommand(victim)
+    hostile = {"header and checksum": legacy_bytes(dict(checkpoint, evolution=pickle.dumps(payload))),
+               "raw pickle": pickle.dumps(payload), "pickle in the settings": legacy_bytes({"settings": payload})}
+    for case, data in hostile.items():
+        for file_name in (NAME + ".ckpt", NAME + run_files.LEGACY_CHECKPOINT_SUFFIX):
+            for stale in (NAME + ".ckpt", NAME + run_files.LEGACY_CHECKPOINT_SUFFIX):
+                if os.path.exists(tmp_path / stale):
+                    os.unlink(tmp_path / stale)
+            completed = resume_with(tmp_path, data, log_dir, file_name)
+            assert_refused_before_any_rank(completed, "old pickle format", "legacy_checkpoint.py", "--fresh")
+            assert not victim.exists(), (case, file_name)
+    # A new start beside an old checkpoint is refused too, naming it.
+    completed = run_train(QUICK + ["--generations", "4"], tmp_path, expect_status=None, timeout=60)
+    assert_refused_before_any_rank(completed, run_files.LEGACY_CHECKPOINT_SUFFIX, "--resume", "--fresh")
+
+
+def test_no_reader_of_train_model_or_plot_progress_imports_pickle():
+    """The payload class is gone for good: no module that reads a file of log/ can unpickle (the MPI channel
+    pickles messages between the ranks of one job, never a file; legacy_checkpoint.py does, when asked)."""
+    for module in ("train.py", "model.py", "plot_progress.py", "run_files.py", "cli.py", "run_log.py", "config.py",
+                   "es.py", "plain_state.py", "landscape.py", "mpi_launch.py"):
+        with open(os.path.join(ROOT, module), encoding="utf-8") as stream:
+            source = stream.read()
+        assert "import pickle" not in source and "allow_pickle=True" not in source and "np.load(" not in source, module
+
+
+def forged(document):
+    """A checkpoint holding `document` with a checksum that matches: damage the checksum does not catch."""
+    return run_files.encode_checkpoint(document)
+
+
+def test_every_damaged_or_foreign_checkpoint_is_refused_in_one_line(tmp_path, saved_run):
+    log_dir, checkpoint, _ = saved_run
+    original = (log_dir / (NAME + ".ckpt")).read_bytes()
+    flipped = bytearray(original)
+    flipped[len(flipped) // 2] ^= 0x01
+    smaller = dict(checkpoint["evolution"], popsize=4)
+    magic = run_files.CHECKPOINT_MAGIC
+
+    def signed_text(text):  # a v3 file whose JSON is `text` and whose checksum matches
+        body = text.encode()
+        return magic + ("%s %d\n" % (hashlib.blake2b(body, digest_size=16).hexdigest(), len(body))).encode() + body
+
+    arrays = '{"document":{"settings":{}},"arrays":[{"dtype":"%s","shape":%s,"offset":%d,"order":"C"}]}'
+    pycma_options = copy.deepcopy(checkpoint["evolution"])
+    pycma_options["optimizer"]["state"]["object"]["_es"]["object"]["opts"] = {"dict": [["signals_filename", 0]]}
+    cases = {
+        "one byte flipped": (bytes(flipped), "checksum"),
+        "truncated": (original[:len(original) // 2], "checksum"),
+        "empty": (b"", "not a checkpoint"),
+        "text": (b"hello\n" * 100000, "not a checkpoint"),
+        "the magic line alone": (magic, "checksum"),
+        "a key missing": (forged({key: value for key, value in checkpoint.items() if key != "rows"}), "row counts"),
+        "more rows than the journal": (forged(dict(checkpoint, rows={"history": 5, "evaluations": 1})),
+                                       "holds 2 generation and 1 evaluation rows but the checkpoint has 5"),
+        "another population": (forged(dict(checkpoint, evolution=smaller)), "population is 4"),
+        "refused settings": (forged(dict(checkpoint, settings=dict(checkpoint["settings"], eval_episodes=-1))),
+                             "--eval_episodes"),
+        "a setting of another kind": (forged(dict(checkpoint, settings=dict(checkpoint["settings"], num_episode="1"))),
+                                      "num_episode is not a int"),
+        "a game that names a module": (forged(dict(checkpoint, settings=dict(checkpoint["settings"],
+                                                                               game="antigravity:Fly-v0"))),
+                                       "holds a run of 'antigravity:Fly-v0', not of cartpole_swingup"),
+        "a list": (forged([1, 2, 3]), "not a checkpoint"),
+        "10^6 nested lists": (signed_text("[" * 10**6 + "]" * 10**6), "damaged or not ours"),
+        "a huge array": (signed_text(arrays % ("<f8", "[1000000000000]", 0)), "damaged or not ours"),
+        "an array of objects": (signed_text(arrays % ("|O", "[1]", 0)), "damaged or not ours"),
+        "an array before the start": (signed_text(arrays % ("<f8", "[1]", -8)), "damaged or not ours"),
+        "pycma's options set by the file": (forged(dict(checkpoint, evolution=pycma_options)), "cannot be resumed"),
+        "a string where a number was": (forged(dict(checkpoint, evolution=dict(checkpoint["evolution"],
+                                                                                 generation="2"))), "generation"),
+    }
+    for case, (data, fragment) in cases.items():
+        completed = resume_with(tmp_path, data, log_dir)
+        assert_refused_before_any_rank(completed, fragment)
+        assert "--fresh" in completed.stderr, case
+    for special, fragment in (("fifo", "not a regular file"), ("/dev/zero", "not a regular file"),
+                              ("directory", "is a directory")):
+        path = tmp_path / (NAME + ".ckpt")
+        os.unlink(path)
+        if special == "fifo":
+            os.mkfifo(path)
+        elif special == "directory":
+            os.mkdir(path)
+        else:
+            os.symlink(special, path)
+        completed = run_train(QUICK + ["--resume"], tmp_path, expect_status=None, timeout=30)
+        assert_refused_before_any_rank(completed, fragment)
+        os.rmdir(path) if special == "directory" else os.unlink(path)
+        (tmp_path / (NAME + ".ckpt")).write_bytes(original)
+
+
+def test_an_old_checkpoint_converts_only_when_trusted_and_then_resumes_as_the_uninterrupted_run(tmp_path, saved_run):
+    import train
+
+    log_dir, checkpoint, straight = saved_run
+    settings = train.settings_from_checkpoint(checkpoint["settings"])
+    evolution = train.Evolution.from_state(settings, train.game_of(settings), checkpoint["evolution"])
+    old = legacy_bytes(dict(checkpoint, evolution=pickle.dumps(evolution)))
+    legacy = tmp_path / (NAME + run_files.LEGACY_CHECKPOINT_SUFFIX)
+    assert_refused_before_any_rank(resume_with(tmp_path, old, log_dir, legacy.name), "old pickle format")
+    convert = [sys.executable, os.path.join(ROOT, "legacy_checkpoint.py"), str(legacy)]
+    untrusted = subprocess.run(convert, capture_output=True, text=True, timeout=60)
+    assert_one_line_usage_error(untrusted, "--trust-this-file")
+    assert not os.path.exists(tmp_path / (NAME + ".ckpt"))
+    trusted = subprocess.run(convert + ["--trust-this-file"], capture_output=True, text=True, timeout=60)
+    assert trusted.returncode == 0 and "warning: reading" in trusted.stderr, trusted.stderr
+    assert run_files.read_checkpoint(str(tmp_path / (NAME + ".ckpt")))["rows"] == checkpoint["rows"]
+    resumed = run_train(QUICK + ["--resume", "--generations", "4"], tmp_path)
+    assert "resuming" in resumed.stdout
+    assert comparable(load(tmp_path, NAME, ".hist.json")) == comparable(load(straight, NAME, ".hist.json"))
+    assert load(tmp_path, NAME, ".json")["params"] == load(straight, NAME, ".json")["params"]
+
+
+# Every optimizer, raw and normalised observations: first 2 generations on one layout, then resumed to 4 on
+# another, against 4 generations straight on a third. CMA-ES at population 4 is under 6, where pycma mirrors.
+RESUMED_CASES = [
+    ("cma", 4, []), ("cma", 8, ["--obs_norm"]), ("cma", 8, ["--cma_diagonal"]),
+    ("pepg", 8, []), ("pepg", 8, ["--obs_norm"]), ("ses", 20, ["--obs_norm"]), ("openes", 8, []),
+    ("ga", 20, ["--obs_norm"]), ("snes", 8, ["--obs_norm"]),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("optimizer, popsize, flags", RESUMED_CASES,
+                         ids=["%s-%d%s" % (case[0], case[1], "".join(case[2])) for case in RESUMED_CASES])
+def test_a_resumed_run_is_the_uninterrupted_one_for_every_optimizer_and_layout(tmp_path, optimizer, popsize, flags):
+    common = [GAME, "-o", optimizer, "-e", "1", "--eval_steps", "2", "--eval_episodes", "2", "-s", "1"] + flags
+    layouts = [["-n", "1", "-t", str(popsize)], ["-n", "2", "-t", str(popsize // 2)],
+               ["-n", str(popsize // 2), "-t", "2"] if popsize <= 8 else ["-n", "4", "-t", str(popsize // 4)]]
+    run_train(common + layouts[0] + ["--generations", "4"], tmp_path / "straight")
+    run_train(common + layouts[1] + ["--generations", "2"], tmp_path / "resumed")
+    run_train(common + layouts[2] + ["--generations", "4", "--resume"], tmp_path / "resumed")
+    name = "%s.%s.1.%d.seed1" % (GAME, optimizer, popsize)
+    straight, resumed = load(tmp_path / "straight", name, ".hist.json"), load(tmp_path / "resumed", name, ".hist.json")
+    assert len(straight["rows"]) == 4 and comparable(straight) == comparable(resumed)
+    for suffix in (".json", ".best.json"):
+        assert load(tmp_path / "straight", name, suffix)["params"] == load(tmp_path / "resumed", name, suffix)["params"]
