@@ -118,12 +118,14 @@ def remove_unfinished_writes(paths):
 
 
 def write_atomically(path, data, sync=True):
-    """Write bytes to `path` via a temporary file and a rename: readers, and a kill at any moment, see the old
-    or the new file, never half of one. `sync` also has the data on disk before the rename (a power cut)."""
+    """Write bytes (or a list of bytes-like pieces, one after another) to `path` via a temporary file and a
+    rename: readers, and a kill at any moment, see the old or the new file, never half of one. `sync` also has
+    the data on disk before the rename (a power cut)."""
     handle, temporary = temporary_beside(path)
     try:
         with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
+            for piece in ([data] if isinstance(data, (bytes, bytearray, memoryview)) else data):
+                stream.write(piece)
             stream.flush()
             if sync:
                 os.fsync(stream.fileno())
@@ -278,8 +280,9 @@ def legacy_refusal(path):
             "start over with --fresh" % (path, path))
 
 
-def encode_checkpoint(document):
-    """The bytes of a checkpoint holding `document`: JSON-able values and numpy arrays, nested."""
+def checkpoint_chunks(document):
+    """The bytes of a checkpoint holding `document` (JSON-able values and numpy arrays, nested), as pieces to
+    write one after another: the arrays' own memory, not copies (a full covariance may be megabytes)."""
     arrays, blocks, offset = [], [], 0
 
     def lifted(value):
@@ -290,9 +293,10 @@ def encode_checkpoint(document):
             if array.dtype.str not in CHECKPOINT_DTYPES:
                 raise TypeError("a checkpoint cannot hold an array of %s" % value.dtype)
             nonlocal offset
-            arrays.append({"dtype": array.dtype.str, "shape": list(array.shape), "offset": offset, "order": "F" if fortran else "C"})
-            blocks.append(array.tobytes(order="F" if fortran else "C"))
-            offset += len(blocks[-1])
+            arrays.append({"dtype": array.dtype.str, "shape": list(array.shape), "offset": offset,
+                           "order": "F" if fortran else "C"})
+            blocks.append(memoryview(np.ascontiguousarray(array.T if fortran else array)).cast("B"))
+            offset += blocks[-1].nbytes
             return {ARRAY_MARK: len(arrays) - 1}
         if isinstance(value, dict):
             return {key: lifted(item) for key, item in value.items()}
@@ -303,9 +307,15 @@ def encode_checkpoint(document):
         return value
 
     text = json.dumps({"document": lifted(document), "arrays": arrays}, separators=(",", ":")).encode("utf-8")
-    body = text + b"".join(blocks)
-    digest = hashlib.blake2b(body, digest_size=16).hexdigest()
-    return CHECKPOINT_MAGIC + ("%s %d\n" % (digest, len(text))).encode("ascii") + body
+    digest = hashlib.blake2b(text, digest_size=16)
+    for block in blocks:
+        digest.update(block)
+    return [CHECKPOINT_MAGIC + ("%s %d\n" % (digest.hexdigest(), len(text))).encode("ascii"), text] + blocks
+
+
+def encode_checkpoint(document):
+    """The bytes of a checkpoint holding `document`, whole."""
+    return b"".join(checkpoint_chunks(document))
 
 
 def decode_checkpoint(data, source):
@@ -356,7 +366,7 @@ def _with_arrays(value, arrays):
 
 
 def write_checkpoint(path, checkpoint, sync=True):
-    write_atomically(path, encode_checkpoint(checkpoint), sync)
+    write_atomically(path, checkpoint_chunks(checkpoint), sync)
 
 
 def read_checkpoint(path):

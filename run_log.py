@@ -1,4 +1,5 @@
-"""Where a generation's row goes as the run goes: the progress line, a CSV, TensorBoard.
+"""Where a generation's row goes as the run goes: the progress line, a CSV, TensorBoard (and, while an evaluation
+of the mean runs, how far it is: EvaluationProgress).
 
 The master builds one named row per generation (a dict keyed by train.RunRecord.HISTORY_COLUMNS)
 and one per evaluation of the mean (EVALUATION_COLUMNS), and hands each to every sink here.
@@ -85,11 +86,12 @@ class EvaluationProgress:
         self.total = self.done = 0
         self.started_at = self.shown_at = None  # when the first episode was given out; when a line was last shown
         self.done_at = None  # when the last episodes came back
+        self.shown = None  # the line last shown
 
     def start(self, total):
         """A new gather, with `total` evaluation episodes among its jobs (0: none)."""
         self.end()
-        self.total, self.done, self.started_at, self.shown_at = total, 0, None, None
+        self.total, self.done, self.started_at = total, 0, None
 
     def given(self):
         """An evaluation job was handed out: the evaluation's clock starts at the first."""
@@ -122,15 +124,16 @@ class EvaluationProgress:
             print("%sevaluated %d/%d episodes in %s" % (REDRAW_LINE, self.done, self.total, format_duration(
                 time.monotonic() - self.started_at)), flush=True)
         self.total = 0
-        self.shown_at = None
+        self.shown_at = self.shown = None
 
     def _show(self, now):
         line = "evaluating: %d/%d episodes" % (self.done, self.total)
         if self.done:
             ends_at = self.started_at + (self.done_at - self.started_at) * self.total / self.done
             line += ", about %s left" % format_duration(max(0.0, ends_at - now))
-        print((REDRAW_LINE if self.terminal and self.shown_at is not None else "") + line, flush=True)
-        self.shown_at = now
+        if line != self.shown:  # on a terminal the time left changes once a second: no redraw between
+            print((REDRAW_LINE if self.terminal and self.shown_at is not None else "") + line, flush=True)
+        self.shown_at, self.shown = now, line
 
 
 class CsvSink:

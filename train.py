@@ -224,7 +224,8 @@ class Settings:
                 "(log_dir/tensorboard/NAME), e.g. csv,tensorboard"})
     chosen_run_name: Optional[str] = dataclasses.field(default=None, metadata={
         "flags": ("--run_name",), "type": "file_name", "metavar": "NAME",
-        "help": "name the run's files NAME.* instead of GAME.OPTIMIZER.EPISODES.POP[.seedS]"})
+        "help": "name the run's files NAME.* instead of GAME.OPTIMIZER.EPISODES.POP[.seedS]; a NAME ending like a "
+                "run file's suffix (R.best, R.lock, ...) is refused, as its files would mix with run R's"})
 
     @property
     def popsize(self):
@@ -798,21 +799,26 @@ class Evolution:
             if state.get(key) != expected:
                 raise ValueError(what % (state.get(key), expected))
         evolution = new_evolution(settings, game)
-        evolution.optimizer.set_state(state.get("optimizer"))
-        evolution.generation = _checked(state, "generation", int, minimum=0)
-        evolution.best_eval_score = _checked(state, "best_eval_score", float, optional=True)
-        evolution.best_eval_params = _checked_array(state, "best_eval_params", (game.param_count,), optional=True)
-        evolution.best_eval_generation = _checked(state, "best_eval_generation", int, minimum=0, optional=True)
+        evolution.take_state(state, game.input_size)
+        return evolution
+
+    def take_state(self, state, input_size):
+        """Become what `state` (a state() of an Evolution built alike) holds; ValueError if it does not fit."""
+        self.optimizer.set_state(state.get("optimizer"))
+        self.generation = _checked(state, "generation", int, minimum=0)
+        self.best_eval_score = _checked(state, "best_eval_score", float, optional=True)
+        self.best_eval_params = _checked_array(state, "best_eval_params", (self.optimizer.num_params,), optional=True)
+        self.best_eval_generation = _checked(state, "best_eval_generation", int, minimum=0, optional=True)
         normalization = state.get("best_eval_normalization")
-        evolution.best_eval_normalization = None if normalization is None else model_module().ObservationNormalization(
-            _checked_array(normalization, "mean", (game.input_size,)), _checked_array(normalization, "std", (game.input_size,)))
-        evolution.episode_cap = _checked(state, "episode_cap", int, minimum=-1)
+        self.best_eval_normalization = None if normalization is None else model_module().ObservationNormalization(
+            _checked_array(normalization, "mean", (input_size,)), _checked_array(normalization, "std", (input_size,)))
+        self.episode_cap = _checked(state, "episode_cap", int, minimum=-1)
         stats = state.get("observation_stats")
-        if (stats is None) != (evolution.observation_stats is None):
+        if (stats is None) != (self.observation_stats is None):
             raise ValueError("its observation statistics do not fit the run's --obs_norm")
         if stats is not None:
-            evolution.observation_stats.set_state(stats)
-        return evolution
+            self.observation_stats.set_state(stats)
+        self._solutions = self._state_digest = self._normalization = None
 
     def observation_normalization(self):
         """What every rank feeds the policy this generation (fixed until conclude); None: raw observations."""
@@ -1540,8 +1546,8 @@ def run_master(channel, settings, game, names_given=frozenset(), hosts=None):
                 evaluate_at_stop(settings, record, evolution, dispatcher, interrupted)
             with log_writes(record):
                 record.write_tables(evolution)
-                for role in ("journal", "checkpoint"):  # a clean stop leaves everything on disk
-                    run_files.sync_file(record.paths[role])
+                record.journal.sync()  # a clean stop leaves everything on disk: the rows, then the checkpoint
+                run_files.sync_file(record.paths["checkpoint"])
             print("stopped: %s; generation %d is saved in %s (continue with --resume)"
                   % (reason, evolution.generation - 1, record.paths["current"]), flush=True)
         else:

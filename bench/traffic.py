@@ -54,7 +54,7 @@ def master(channel, args):
             evolution = train.Evolution(es.make_optimizer(optimizer_name, num_params, POPSIZE, seed=1),
                                         args.observation_size or None)
             for rank in worker_ranks:
-                channel.send(mpi_protocol.Start(settings, evolution), rank)
+                channel.send(mpi_protocol.Start(settings, evolution.state()), rank)
             dispatcher = train.JobDispatcher(channel, worker_ranks, settings)
             for _ in range(args.generations):
                 dispatcher.start(train.plan_jobs(settings, evolution), None)
@@ -86,8 +86,10 @@ def worker(channel, args):
 
     import numpy as np
 
+    import es
     import model
     import mpi_protocol
+    import train
 
     while True:
         _, start = channel.receive(0)
@@ -96,7 +98,10 @@ def worker(channel, args):
             return
         start_bytes = channel.bytes_received
         bytes_sent = 0
-        evolution = start.evolution
+        state = start.evolution_state  # taken into a twin built alike, as train.py's workers do
+        evolution = train.Evolution(es.make_optimizer(start.settings.optimizer, state["param_count"], POPSIZE, seed=1),
+                                    args.observation_size or None)
+        evolution.take_state(state, args.observation_size)
         while True:
             _, message = channel.receive(0)
             if isinstance(message, mpi_protocol.Stop):

@@ -2,17 +2,22 @@
 before any rank starts, the old pickle format is refused and converted only when asked, and a resumed run is
 the uninterrupted one for every optimizer and layout."""
 
+import contextlib
 import copy
 import hashlib
+import json
 import os
 import pickle
+import random
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
 import run_files
-from conftest import ROOT, assert_one_line_usage_error, comparable, load, run_train
+from conftest import ROOT, assert_one_line_usage_error, comparable, load, run_train, train_command
 
 GAME = "cartpole_swingup"
 QUICK = [GAME, "-n", "2", "-t", "4", "-e", "1", "--eval_episodes", "2", "--sigma_init", "0.5"]
@@ -200,3 +205,100 @@ def test_a_resumed_run_is_the_uninterrupted_one_for_every_optimizer_and_layout(t
     assert len(straight["rows"]) == 4 and comparable(straight) == comparable(resumed)
     for suffix in (".json", ".best.json"):
         assert load(tmp_path / "straight", name, suffix)["params"] == load(tmp_path / "resumed", name, suffix)["params"]
+
+
+def assert_every_file_whole(log_dir, name):
+    """Each file of the run parses whole: the JSON documents, every journal line, the checkpoint (checksum too)."""
+    for suffix in (".json", ".best.json", ".hist.json", ".log.json"):
+        path = log_dir / (name + suffix)
+        if path.exists():
+            with open(path, encoding="utf-8") as stream:
+                json.load(stream)
+    if (log_dir / (name + ".rows.jsonl")).exists():
+        for line in (log_dir / (name + ".rows.jsonl")).read_text().splitlines():
+            json.loads(line)
+    if (log_dir / (name + ".ckpt")).exists():
+        run_files.read_checkpoint(str(log_dir / (name + ".ckpt")))
+
+
+def start_detached(arguments, log_dir):
+    return subprocess.Popen(train_command(arguments, log_dir), cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def descendants(pid):
+    """`pid` and every process below it (mpiexec, its proxy and each rank start sessions of their own)."""
+    children = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            with contextlib.suppress(OSError), open("/proc/%s/stat" % entry) as stream:
+                parent = int(stream.read().rpartition(")")[2].split()[1])
+                children.setdefault(parent, []).append(int(entry))
+    found, waiting = [], [pid]
+    while waiting:
+        found.append(waiting.pop())
+        waiting.extend(children.get(found[-1], []))
+    return found
+
+
+def kill_when(process, moment):
+    """SIGKILL to the whole job (launcher, mpiexec, every rank) at once, when `moment()` is true or it ends."""
+    tree = descendants(process.pid)
+    while process.poll() is None and not moment():
+        time.sleep(0.0005)
+        if len(tree) < 6:  # until mpiexec has started its ranks
+            tree = descendants(process.pid)
+    for pid in sorted(tree, reverse=True):  # the ranks, rank 0 among them, before their launchers
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    process.wait(timeout=30)
+
+
+@pytest.mark.slow
+def test_twenty_kills_at_any_moment_and_mid_save_leave_every_file_whole_and_the_run_uninterrupted(tmp_path):
+    # 701 parameters under full CMA-ES: a 4 MB checkpoint, so a save takes long enough to be killed in.
+    common = [GAME, "-o", "cma", "-n", "2", "-t", "4", "-e", "1", "--eval_steps", "5", "--eval_episodes", "2",
+              "-s", "2", "--hidden", "100", "--generations", "30"]
+    name = "%s-h100.cma.1.8.seed2" % GAME
+    run_train(common, tmp_path / "straight")
+    log_dir = tmp_path / "killed"
+    log_dir.mkdir()
+    random_state = random.Random(20)
+    mid_save = 0
+    for kill in range(20):
+        resume = ["--resume"] if (log_dir / (name + ".ckpt")).exists() else []
+        process = start_detached(common + resume, log_dir)
+        if kill % 2:  # at a random moment
+            deadline = time.monotonic() + random_state.uniform(0.5, 4.0)
+            kill_when(process, lambda: time.monotonic() > deadline)
+        else:  # while the checkpoint is being written: its temporary file is there
+            kill_when(process, lambda: any(entry.name.startswith(".tmp-" + name + ".ckpt")
+                                           for entry in os.scandir(log_dir)))
+            mid_save += any(entry.name.startswith(".tmp-") for entry in os.scandir(log_dir))
+        assert process.returncode is not None
+        wait_for_the_lock(log_dir, name)
+        assert_every_file_whole(log_dir, name)
+    assert mid_save >= 5  # of the 10 kills aimed at a save, this many left its temporary file: killed inside it
+    finished = run_train(common + ["--resume"] if (log_dir / (name + ".ckpt")).exists() else common, log_dir)
+    assert "completed 30 generations" in finished.stdout
+    assert comparable(load(log_dir, name, ".hist.json")) == comparable(load(tmp_path / "straight", name, ".hist.json"))
+    for suffix in (".json", ".best.json"):
+        assert load(log_dir, name, suffix)["params"] == load(tmp_path / "straight", name, suffix)["params"]
+    assert not [entry.name for entry in os.scandir(log_dir) if entry.name.startswith(".tmp-")]
+
+
+def wait_for_the_lock(log_dir, name, timeout_s=20):
+    """Until no rank of a killed job holds the run's lock (they end with their session, within a second)."""
+    import fcntl
+
+    deadline = time.monotonic() + timeout_s
+    path = log_dir / (name + ".lock")
+    while path.exists():
+        with open(path, "a") as stream:
+            try:
+                fcntl.lockf(stream, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.lockf(stream, fcntl.LOCK_UN)
+                return
+            except OSError:
+                assert time.monotonic() < deadline, "a rank of the killed job still holds the lock"
+        time.sleep(0.1)

@@ -151,6 +151,7 @@ def test_a_worker_waiting_for_its_resync_ends_when_the_master_goes_silent(tmp_pa
             pass
     assert process.returncode != 0
     assert "error: rank 1 on host" in stderr and "has heard nothing from the master" in stderr, stderr
+    assert len(stderr.splitlines()) == 1, stderr
 
 
 def can_mount_tmpfs(directory):
@@ -180,8 +181,9 @@ def test_a_full_disk_ends_the_run_in_one_line_and_resume_continues_once_there_is
         _, stderr = process.communicate(timeout=120)
         assert process.returncode != 0
         assert "Traceback" not in stderr
-        [line] = [line for line in stderr.splitlines() if line.startswith("error: ")]
-        assert "No space left on device" in line and str(log_dir) in line and "--resume" in line
+        [line] = stderr.splitlines()  # the one line, and nothing of MPI_Abort's after it
+        assert line.startswith("error: ") and "No space left on device" in line
+        assert str(log_dir) in line and "--resume" in line
         assert "is safely on disk" in line
         assert not [name for name in os.listdir(log_dir) if name.startswith(".tmp-")]
         saved = load(log_dir, "cartpole_swingup.pepg.1.8", ".hist.json")  # whole

@@ -5,7 +5,6 @@ import json
 import os
 import shutil
 import signal
-import subprocess
 import time
 
 import pytest
@@ -265,8 +264,8 @@ def test_a_huge_damaged_file_is_refused_in_a_short_line(saved_run, tmp_path):
     checkpoint = run_files.read_checkpoint(checkpoint_path)
     huge = "x" * 1_000_000
     for setting, value, fragment in (("chosen_run_name", huge, "--run_name"), ("game", huge, "x" * 100),
-                                     ("eval_episodes", [huge] * 4, "--eval_episodes must be a whole number"),
-                                     ("num_episode", 10**4000, "--num_episode must be a whole number")):
+                                     ("eval_episodes", [huge] * 4, "eval_episodes"),
+                                     ("num_episode", 10**4000, "num_episode")):
         damaged = dict(checkpoint, settings=dict(checkpoint["settings"], **{setting: value}))
         try:
             run_files.write_checkpoint(checkpoint_path, damaged)
