@@ -206,7 +206,8 @@ class Settings:
                 "every second while it steps, for this many seconds: its host is unreachable or the rank is stuck; "
                 "a worker that hears nothing from the master that long ends itself (0: wait forever)"})
     job_timeout: float = dataclasses.field(default=600.0, metadata={
-        "help": "end the run if a worker holding jobs returns nothing for this many seconds (0: wait forever)"})
+        "help": "end the run if a worker holding jobs returns nothing for this many seconds, at least 1 "
+                "(0: wait forever)"})
     resume: bool = dataclasses.field(default=False, metadata={
         "help": "continue the run saved in log_dir from its last completed generation"})
     fresh: bool = dataclasses.field(default=False, metadata={
@@ -689,7 +690,7 @@ def load_resume_point(checkpoint, command_settings):
     if not os.path.exists(checkpoint) and os.path.lexists(legacy):
         raise UsageError(run_files.legacy_refusal(legacy))
     if not os.path.exists(checkpoint):
-        aside = os.path.join(command_settings.log_dir, command_settings.run_name + ".replaced")
+        aside = run_files.aside_path(command_settings.log_dir, command_settings.run_name)
         if os.path.exists(os.path.join(aside, os.path.basename(checkpoint))):
             raise UsageError("no checkpoint %s to resume, but a --fresh start stopped before its first generation "
                              "left the old run's files in %s: move them back to resume it" % (checkpoint, aside))
@@ -1395,7 +1396,7 @@ class RunRecord:
         # are synced (in that order) once a second, not every generation, whose own cost may be milliseconds.
         sync = time.monotonic() - self.synced_at >= SYNC_INTERVAL_S
         if sync:
-            run_files.sync_file(self.paths["journal"])
+            self.journal.sync()
             self.synced_at = time.monotonic()
         run_files.write_checkpoint(self.paths["checkpoint"], sync=sync, checkpoint={
             "settings": self.settings_and_game_dicts()[0], "evolution": evolution_state,

@@ -5,7 +5,6 @@ it matters (layouts, resume, replay)."""
 import dataclasses
 import json
 import os
-import pickle
 import subprocess
 import sys
 

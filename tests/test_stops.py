@@ -16,6 +16,7 @@ import time
 
 import pytest
 
+import run_files
 from conftest import (ROOT, assert_one_line_usage_error, default_stop_signals, load, run_train, start_train,
                       train_command)
 
@@ -55,7 +56,7 @@ def test_a_stop_during_the_evaluation_at_the_stop_of_a_slow_env_is_answered_at_o
     assert stopped.startswith("stopped: completed 1 generations; generation 0 is saved in"), stopped
     assert [row[0] for row in load(tmp_path, LONG_NAME, ".hist.json")["rows"]] == [0]
     assert load(tmp_path, LONG_NAME, ".json")["generation"] == 1
-    assert os.path.exists(tmp_path / (LONG_NAME + ".state.pkl"))
+    assert os.path.exists(run_files.run_paths(str(tmp_path), LONG_NAME)["checkpoint"])
 
 
 def test_a_stop_in_the_first_generation_of_a_slow_env_is_answered_at_once(tmp_path):
