@@ -420,7 +420,8 @@ class EvolutionStrategy:
             raise plain_state.StateMismatch("unsupported optimizer state format %r" % (
                 state.get("format") if isinstance(state, dict) else None,))
         if state.get("optimizer") != type(self).__name__:
-            raise plain_state.StateMismatch("the state is for %r, not for a %s" % (state.get('optimizer'), type(self).__name__))
+            raise plain_state.StateMismatch("the state is for %r, not for a %s" % (
+                state.get("optimizer"), type(self).__name__))
         plain_state.graft(self, state.get("state"), self._settings_objects())
 
     def _settings_objects(self):

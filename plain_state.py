@@ -27,8 +27,8 @@ import numpy as np
 # Arrays whose values are numbers, stored as they are: booleans, integers and floats.
 ARRAY_KINDS = frozenset("biuf")
 LEAF_TYPES = (type(None), bool, int, float)
-# The twin's own, never taken from a tree: text (paths, option strings pycma evaluates), modules, and
-# whatever can be called (functions, classes, and objects with a __call__, whose state lives elsewhere).
+# The twin's own, never taken from a tree: text (paths, option strings pycma evaluates) and modules; so are
+# functions, classes and C's callables (numpy's functions), which _Capture keeps as it meets them.
 KEPT_TYPES = (str, bytes, types.ModuleType)
 CONTAINER_TYPES = (tuple, list, dict, np.ndarray, np.random.Generator)
 _HEAP_TYPE = 1 << 9  # Py_TPFLAGS_HEAPTYPE: a class defined in Python, not one of C's

@@ -342,7 +342,7 @@ def decode_checkpoint(data, source):
 
 
 def _array_from(blob, description):
-    dtype, shape, offset, order = description["dtype"], description["shape"], description["offset"], description["order"]
+    dtype, shape, offset, order = (description[key] for key in ("dtype", "shape", "offset", "order"))
     if dtype not in CHECKPOINT_DTYPES or not all(isinstance(size, int) and size >= 0 for size in shape) \
             or not isinstance(offset, int) or offset < 0 or order not in ("C", "F"):
         raise ValueError("an array description is not one of ours")

@@ -781,7 +781,8 @@ class Evolution:
         """Everything a resume or a resynchronised worker continues from, as plain data (numbers, arrays,
         lists: es's get_state), taken between generations: a generation asked but not concluded is not in it."""
         normalization = self.best_eval_normalization
-        return {"optimizer": self.optimizer.get_state(), "popsize": self.optimizer.popsize, "param_count": self.optimizer.num_params,
+        return {"optimizer": self.optimizer.get_state(), "popsize": self.optimizer.popsize,
+                "param_count": self.optimizer.num_params,
                 "generation": self.generation, "best_eval_score": self.best_eval_score,
                 "best_eval_params": self.best_eval_params, "best_eval_generation": self.best_eval_generation,
                 "best_eval_normalization": None if normalization is None else {

@@ -302,3 +302,28 @@ def wait_for_the_lock(log_dir, name, timeout_s=20):
             except OSError:
                 assert time.monotonic() < deadline, "a rank of the killed job still holds the lock"
         time.sleep(0.1)
+
+
+def test_a_pickle_that_runs_a_command_runs_nowhere_a_file_is_read(tmp_path, saved_run):
+    """The same payload as the journal a resume reads, the parameter file model.py replays, the history
+    plot_progress.py draws: each is refused in one line, and nothing runs."""
+    from conftest import run_script
+
+    log_dir, _, _ = saved_run
+    victim = tmp_path / "created-by-the-file"
+    payload = pickle.dumps(RunsAShellCommand(victim))
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    for suffix in (".ckpt", ".json", ".hist.json", ".log.json"):
+        (run_dir / (NAME + suffix)).write_bytes((log_dir / (NAME + suffix)).read_bytes())
+    (run_dir / (NAME + ".rows.jsonl")).write_bytes(payload)
+    resumed = run_train(QUICK + ["--resume", "--generations", "4"], run_dir, expect_status=None, timeout=60)
+    assert_refused_before_any_rank(resumed, "rows")
+    (tmp_path / "params.json").write_bytes(payload)
+    replayed = run_script("model.py", GAME, tmp_path / "params.json", timeout=60)
+    assert_one_line_usage_error(replayed)
+    (run_dir / (NAME + ".rows.jsonl")).write_bytes((log_dir / (NAME + ".rows.jsonl")).read_bytes())
+    (run_dir / (NAME + ".hist.json")).write_bytes(payload)
+    plotted = run_script("plot_progress.py", run_dir / NAME, "-o", tmp_path / "out.png", timeout=60)
+    assert_one_line_usage_error(plotted)
+    assert not victim.exists()
