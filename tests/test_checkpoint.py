@@ -243,11 +243,11 @@ def descendants(pid):
 
 def kill_when(process, moment):
     """SIGKILL to the whole job (launcher, mpiexec, every rank) at once, when `moment()` is true or it ends."""
-    tree = descendants(process.pid)
+    tree, looked_at = descendants(process.pid), time.monotonic()
     while process.poll() is None and not moment():
         time.sleep(0.0005)
-        if len(tree) < 6:  # until mpiexec has started its ranks
-            tree = descendants(process.pid)
+        if time.monotonic() - looked_at > 0.05:  # the job's processes as they come (ranks, their watchers)
+            tree, looked_at = descendants(process.pid), time.monotonic()
     for pid in sorted(tree, reverse=True):  # the ranks, rank 0 among them, before their launchers
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
@@ -256,35 +256,43 @@ def kill_when(process, moment):
 
 @pytest.mark.slow
 def test_twenty_kills_at_any_moment_and_mid_save_leave_every_file_whole_and_the_run_uninterrupted(tmp_path):
-    # 701 parameters under full CMA-ES: a 4 MB checkpoint, so a save takes long enough to be killed in.
+    # 995 parameters under full CMA-ES: a 16 MB checkpoint, so a save takes long enough to be killed in.
     common = [GAME, "-o", "cma", "-n", "2", "-t", "4", "-e", "1", "--eval_steps", "5", "--eval_episodes", "2",
-              "-s", "2", "--hidden", "100", "--generations", "30"]
-    name = "%s-h100.cma.1.8.seed2" % GAME
-    run_train(common, tmp_path / "straight")
+              "-s", "2", "--hidden", "142"]
+    name = "%s-h142.cma.1.8.seed2" % GAME
     log_dir = tmp_path / "killed"
     log_dir.mkdir()
     random_state = random.Random(20)
-    mid_save = 0
-    for kill in range(20):
+    mid_save, left_over = 0, set()
+    for kill in range(20):  # a run with no end of its own, killed 20 times
         resume = ["--resume"] if (log_dir / (name + ".ckpt")).exists() else []
-        process = start_detached(common + resume, log_dir)
+        process = start_detached(common + ["--generations", "1000000"] + resume, log_dir)
         if kill % 2:  # at a random moment
             deadline = time.monotonic() + random_state.uniform(0.5, 4.0)
             kill_when(process, lambda: time.monotonic() > deadline)
-        else:  # while the checkpoint is being written: its temporary file is there
-            kill_when(process, lambda: any(entry.name.startswith(".tmp-" + name + ".ckpt")
-                                           for entry in os.scandir(log_dir)))
-            mid_save += any(entry.name.startswith(".tmp-") for entry in os.scandir(log_dir))
-        assert process.returncode is not None
+        else:  # while the checkpoint is being written: a temporary file of its own is there
+            kill_when(process, lambda: bool(temporary_checkpoints(log_dir, name) - left_over))
+            mid_save += bool(temporary_checkpoints(log_dir, name) - left_over)
+        left_over = temporary_checkpoints(log_dir, name)  # until the next start removes them
+        assert process.returncode == -signal.SIGKILL, process.stderr.read()
         wait_for_the_lock(log_dir, name)
         assert_every_file_whole(log_dir, name)
-    assert mid_save >= 5  # of the 10 kills aimed at a save, this many left its temporary file: killed inside it
-    finished = run_train(common + ["--resume"] if (log_dir / (name + ".ckpt")).exists() else common, log_dir)
-    assert "completed 30 generations" in finished.stdout
+    assert mid_save >= 5  # of the 10 kills aimed at a save, these left its temporary file: they landed inside it
+    saved = run_files.read_checkpoint(str(log_dir / (name + ".ckpt")))["rows"]["history"]
+    assert saved >= 10  # generations the kills let the run complete
+    total = str(saved + 3)
+    finished = run_train(common + ["--generations", total, "--resume"], log_dir)
+    assert "completed %s generations" % total in finished.stdout
+    run_train(common + ["--generations", total], tmp_path / "straight")
     assert comparable(load(log_dir, name, ".hist.json")) == comparable(load(tmp_path / "straight", name, ".hist.json"))
     for suffix in (".json", ".best.json"):
         assert load(log_dir, name, suffix)["params"] == load(tmp_path / "straight", name, suffix)["params"]
     assert not [entry.name for entry in os.scandir(log_dir) if entry.name.startswith(".tmp-")]
+
+
+def temporary_checkpoints(log_dir, name):
+    """The names of the checkpoint's temporary files in `log_dir` (run_files.write_atomically's)."""
+    return {entry.name for entry in os.scandir(log_dir) if entry.name.startswith(".tmp-" + name + ".ckpt")}
 
 
 def wait_for_the_lock(log_dir, name, timeout_s=20):

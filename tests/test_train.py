@@ -471,9 +471,10 @@ def test_ctrl_c_while_starting_ends_every_rank(tmp_path, delay_s):
     process = start_train([GAME, "-n", "2", "-t", "4"], tmp_path)
     time.sleep(delay_s)
     process.send_signal(signal.SIGINT)
-    _, stderr = process.communicate(timeout=30)
-    said = [line for line in stderr.splitlines() if line.startswith(("stopped:", "error:", "Traceback"))]
-    assert len(said) == 1 and said[0].startswith("stopped: interrupted"), stderr
+    stdout, stderr = process.communicate(timeout=30)
+    # The launcher says it on stderr; the master, if its loop had begun, on stdout with what it saved.
+    said = [line for line in (stdout + stderr).splitlines() if line.startswith(("stopped:", "error:", "Traceback"))]
+    assert len(said) == 1 and said[0].startswith("stopped: interrupted"), stdout + stderr
     assert process.returncode in (0, 130), stderr  # 0: the master's loop had begun, and it saved and stopped
     deadline = time.monotonic() + 10
     while processes_mentioning(str(tmp_path)) and time.monotonic() < deadline:
