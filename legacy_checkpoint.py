@@ -17,6 +17,8 @@ import sys
 
 import cli
 import run_files
+import training.evolution
+import training.settings
 
 TRUST_FLAG = "--trust-this-file"
 
@@ -42,12 +44,10 @@ def read_legacy(path):
 
 def convert(path):
     """Write the data-only checkpoint of the old one at `path` beside it; returns the new file's path."""
-    import train  # the old pickles name train.Evolution: the module must be `train`, not __main__
-
     checkpoint, old_evolution = read_legacy(path)
-    settings = train.settings_from_checkpoint(checkpoint["settings"])
-    game = train.game_of(settings)
-    evolution = train.new_evolution(settings, game)
+    settings = training.settings.settings_from_checkpoint(checkpoint["settings"])
+    game = training.settings.game_of(settings)
+    evolution = training.evolution.new_evolution(settings, game)
     evolution.__dict__.update(vars(old_evolution))  # attributes added since that checkpoint keep their defaults
     converted = dict(checkpoint, evolution=evolution.state(), settings=dataclasses.asdict(settings))
     target = path[:-len(run_files.LEGACY_CHECKPOINT_SUFFIX)] + run_files.SUFFIXES["checkpoint"] \

@@ -273,6 +273,11 @@ LEGACY_CHECKPOINT_HEADER = b"train.py checkpoint v2 blake2b-128 "
 LEGACY_CHECKPOINT_SUFFIX = ".state.pkl"
 
 
+def legacy_checkpoint_path(log_dir, name):
+    """Where the run `name` kept its checkpoint in the pickle format before v3 (refused; --fresh sets it aside)."""
+    return os.path.join(log_dir, name + LEGACY_CHECKPOINT_SUFFIX)
+
+
 def legacy_refusal(path):
     """Why a checkpoint of the old pickle format is not read, and what to do."""
     return ("%s is a checkpoint in train.py's old pickle format, which can run code when read, so it is not read: "

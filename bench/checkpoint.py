@@ -20,6 +20,9 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import training.evolution  # noqa: E402
+import training.settings  # noqa: E402
+
 POPSIZE = 32
 
 
@@ -44,8 +47,6 @@ def median_s(action, repeats):
 
 def measure(evolution, settings, game, directory, repeats):
     import run_files
-    import train
-
     new_path, old_path = os.path.join(directory, "run.ckpt"), os.path.join(directory, "run.state.pkl")
     checkpoint = {"settings": {}, "rows": {"history": evolution.generation, "evaluations": 0}, "elapsed_s": 0.0}
     take_s = median_s(evolution.state, repeats)
@@ -54,7 +55,7 @@ def measure(evolution, settings, game, directory, repeats):
     old_save_s = median_s(lambda: run_files.write_atomically(old_path, pickle.dumps(
         dict(checkpoint, evolution=pickle.dumps(evolution, protocol=pickle.HIGHEST_PROTOCOL)),
         protocol=pickle.HIGHEST_PROTOCOL)), repeats)
-    load_s = median_s(lambda: train.Evolution.from_state(settings, game, run_files.read_checkpoint(new_path)[
+    load_s = median_s(lambda: training.evolution.Evolution.from_state(settings, game, run_files.read_checkpoint(new_path)[
         "evolution"]), repeats)
     return {"new bytes": os.path.getsize(new_path), "old bytes": os.path.getsize(old_path), "take ms": take_s * 1e3,
             "save ms": save_s * 1e3, "old save ms": old_save_s * 1e3, "load ms": load_s * 1e3}
@@ -67,20 +68,18 @@ def main():
     import numpy as np
 
     import config
-    import train
-
     columns = ("new bytes", "old bytes", "take ms", "save ms", "old save ms", "load ms")
     print("%-6s %7s %6s " % ("opt", "params", "gens") + " ".join("%12s" % column for column in columns))
     with tempfile.TemporaryDirectory() as directory:
         for optimizer in args.optimizers:
             for num_params in args.sizes:
-                settings = train.Settings(game="bullet_racecar", optimizer=optimizer, num_worker=1,
+                settings = training.settings.Settings(game="bullet_racecar", optimizer=optimizer, num_worker=1,
                                           num_worker_trial=POPSIZE)
                 base = config.get_game(settings.game)
                 # A linear policy of one output: n - 1 weights and a bias.
                 game = dataclasses.replace(base, input_size=num_params - 1, output_size=1, layers=(), time_factor=0,
                                            output_noise=(False, False, False), action_mode="raw")
-                evolution = train.new_evolution(settings, game)
+                evolution = training.evolution.new_evolution(settings, game)
                 assert evolution.optimizer.num_params == num_params, evolution.optimizer.num_params
                 done = 0
                 for generations in sorted(args.generations):

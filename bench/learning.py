@@ -25,7 +25,9 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-import train  # noqa: E402
+import run_files  # noqa: E402
+import training.settings  # noqa: E402
+
 
 REPLAY_SEED = 1_000_003  # model.py --seed for the replays: episodes no training job played
 
@@ -92,7 +94,7 @@ def main(argv=None):
     split = argv.index("--") if "--" in argv else len(argv)
     args = parser.parse_args(argv[:split])
     train_arguments = [args.game] + argv[split + 1:]
-    settings = train.parse_settings(train_arguments + ["--steps", str(args.steps)])
+    settings = training.settings.parse_settings(train_arguments + ["--steps", str(args.steps)])
     print("%s: %s" % (args.game, " ".join(train_arguments[1:]) or "(the game's recipe and defaults)"), flush=True)
     print("%5s %12s %12s %12s %10s %10s" % ("seed", "final mean", "best file", "train steps", "wall s", "steps/s"),
           flush=True)
@@ -104,7 +106,7 @@ def main(argv=None):
         started = time.monotonic()
         subprocess.run(command, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
         wall_s = time.monotonic() - started
-        paths = train.run_files.run_paths(log_dir, dataclasses.replace(settings, seed_start=seed).run_name)
+        paths = run_files.run_paths(log_dir, dataclasses.replace(settings, seed_start=seed).run_name)
         history, evaluations = read_rows(paths["history"]), read_rows(paths["evaluations"])
         curves[seed] = (history, evaluations)
         final_mean, _ = replay_mean(args.game, paths["current"], args.episodes)

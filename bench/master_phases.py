@@ -24,17 +24,18 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PHASES = (  # (module, owner, function, phase)
-    ("train", "Evolution", "candidates", "ask"),
-    ("train", "Evolution", "state_digest", "digest"),
-    ("train", "Evolution", "conclude", "conclude (tell)"),
-    ("train", "JobDispatcher", "start", "start (first jobs)"),
-    ("train", "JobDispatcher", "finish", "finish (results)"),
-    ("train", "JobDispatcher", "_give", "give"),
-    ("train", "JobDispatcher", "_check_silence", "check_silence"),
-    ("mpi_protocol", "PollPace", "sleep", "sleep"),
-    ("mpi_protocol", "Channel", "poll", "poll"),
-    ("train", None, "finish_generation", "finish_generation (files)"),
-    ("train", None, "summarise", "summarise"),
+    ("training.evolution", "Evolution", "candidates", "ask"),
+    ("training.evolution", "Evolution", "state_digest", "digest"),
+    ("training.evolution", "Evolution", "conclude", "conclude (tell)"),
+    ("training.dispatcher", "JobDispatcher", "start", "start (first jobs)"),
+    ("training.dispatcher", "JobDispatcher", "finish", "finish (results)"),
+    ("training.dispatcher", "JobDispatcher", "_give", "give"),
+    ("training.dispatcher", "JobDispatcher", "_check_silence", "check_silence"),
+    ("mpi.protocol", "PollPace", "sleep", "sleep"),
+    ("mpi.protocol", "Channel", "poll", "poll"),
+    # the generation loop looks these two up in training.master, where they are called
+    ("training.master", None, "finish_generation", "finish_generation (files)"),
+    ("training.master", None, "summarise", "summarise"),
 )
 
 

@@ -20,7 +20,8 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-import train  # noqa: E402
+import training.settings  # noqa: E402
+
 
 
 def main():
@@ -29,7 +30,7 @@ def main():
     parser.add_argument("train_arguments", nargs=argparse.REMAINDER)
     args = parser.parse_args()
     train_arguments = [argument for argument in args.train_arguments if argument != "--"]
-    settings = train.parse_settings(train_arguments)
+    settings = training.settings.parse_settings(train_arguments)
     print("%6s %12s %12s %12s %10s" % ("seed", "best eval", "at gen", "generations", "wall s"))
     reached = 0
     for seed in args.seeds:

@@ -4,8 +4,8 @@
     python bench/traffic.py --sizes 10 1000 --generations 2
     python bench/traffic.py --observation_size 28     # with observation normalisation (the ant's 28 values)
 
-It drives the trainer's own pieces (train.Evolution, train.plan_jobs, train.JobDispatcher and
-mpi_protocol.Channel) with a sphere fitness in place of rollouts, so the counts are the real
+It drives the trainer's own pieces (training.evolution.Evolution, training.jobs.plan_jobs, training.dispatcher.JobDispatcher and
+mpi.protocol.Channel) with a sphere fitness in place of rollouts, so the counts are the real
 pickled messages of a run: the Jobs a worker is handed and the Conclude that ends each
 generation. The one-off Start message (the optimizer's whole state) is reported separately.
 With --observation_size K each Result carries a worker's observation statistics of K values and
@@ -18,7 +18,13 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import mpi_launch  # noqa: E402
+import mpi.launch  # noqa: E402
+import mpi.protocol  # noqa: E402
+import training.dispatcher  # noqa: E402
+import training.evolution  # noqa: E402
+import training.jobs  # noqa: E402
+import training.settings  # noqa: E402
+
 
 POPSIZE = 32
 
@@ -32,9 +38,7 @@ def parse_args():
 
 
 def settings_for(optimizer_name):
-    import train
-
-    return train.Settings(game="sphere", optimizer=optimizer_name, num_worker=2, num_worker_trial=POPSIZE // 2,
+    return training.settings.Settings(game="sphere", optimizer=optimizer_name, num_worker=2, num_worker_trial=POPSIZE // 2,
                           eval_steps=10**9)
 
 
@@ -42,31 +46,28 @@ def master(channel, args):
     import numpy as np
 
     import es
-    import mpi_protocol
-    import train
-
     print("%-8s %8s %14s %18s %16s %18s" % ("optimizer", "params", "start bytes", "bytes/generation", "per parameter",
                                            "sent/generation"))
     worker_ranks = range(1, channel.size)
     for optimizer_name in es.OPTIMIZER_NAMES:
         for num_params in args.sizes:
             settings = settings_for(optimizer_name)
-            evolution = train.Evolution(es.make_optimizer(optimizer_name, num_params, POPSIZE, seed=1),
+            evolution = training.evolution.Evolution(es.make_optimizer(optimizer_name, num_params, POPSIZE, seed=1),
                                         args.observation_size or None)
             for rank in worker_ranks:
-                channel.send(mpi_protocol.Start(settings, evolution.state()), rank)
-            dispatcher = train.JobDispatcher(channel, worker_ranks, settings)
+                channel.send(mpi.protocol.Start(settings, evolution.state()), rank)
+            dispatcher = training.dispatcher.JobDispatcher(channel, worker_ranks, settings)
             for _ in range(args.generations):
-                dispatcher.start(train.plan_jobs(settings, evolution), None)
-                outcome = train.summarise(settings, dispatcher.finish(lambda: False))
-                conclude = mpi_protocol.Conclude(evolution.generation, outcome.fitness, None, -1,
+                dispatcher.start(training.jobs.plan_jobs(settings, evolution), None)
+                outcome = training.dispatcher.summarise(settings, dispatcher.finish(lambda: False))
+                conclude = mpi.protocol.Conclude(evolution.generation, outcome.fitness, None, -1,
                                                  outcome.observation_stats)
                 for rank in worker_ranks:
                     channel.send(conclude, rank)
                 evolution.conclude(outcome.fitness, None, -1, False, outcome.observation_stats)
             counts = []
             for rank in worker_ranks:
-                channel.send(mpi_protocol.Stop("next"), rank)
+                channel.send(mpi.protocol.Stop("next"), rank)
             for _ in worker_ranks:
                 _, message = channel.receive()
                 counts.append(message)
@@ -88,9 +89,6 @@ def worker(channel, args):
 
     import es
     import model
-    import mpi_protocol
-    import train
-
     while True:
         _, start = channel.receive(0)
         if start is None:
@@ -99,17 +97,17 @@ def worker(channel, args):
         start_bytes = channel.bytes_received
         bytes_sent = 0
         state = start.evolution_state  # taken into a twin built alike, as train.py's workers do
-        evolution = train.Evolution(es.make_optimizer(start.settings.optimizer, state["param_count"], POPSIZE, seed=1),
+        evolution = training.evolution.Evolution(es.make_optimizer(start.settings.optimizer, state["param_count"], POPSIZE, seed=1),
                                     args.observation_size or None)
         evolution.take_state(state, args.observation_size)
         while True:
             _, message = channel.receive(0)
-            if isinstance(message, mpi_protocol.Stop):
+            if isinstance(message, mpi.protocol.Stop):
                 break
-            if isinstance(message, mpi_protocol.Heartbeat):  # the master's "I am here" to a waiting worker:
+            if isinstance(message, mpi.protocol.Heartbeat):  # the master's "I am here" to a waiting worker:
                 channel.bytes_received -= len(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))  # not counted
                 continue
-            if isinstance(message, mpi_protocol.Conclude):
+            if isinstance(message, mpi.protocol.Conclude):
                 evolution.conclude(message.fitness, None, -1, False, message.observation_stats)
                 continue
             assert evolution.state_digest() == message.state_digest
@@ -120,7 +118,7 @@ def worker(channel, args):
                 if args.observation_size:
                     stats.append(model.ObservationStats(args.observation_size))
                     stats[-1].add_episode(np.random.default_rng(index).normal(size=(100, args.observation_size)))
-            result = mpi_protocol.Result(message.generation, message.index, False, tuple(fitness),
+            result = mpi.protocol.Result(message.generation, message.index, False, tuple(fitness),
                                          (1,) * message.count, 0.0, 0.0, tuple(stats) if stats else None)
             bytes_sent += len(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
             channel.send(result, 0)
@@ -131,13 +129,11 @@ def worker(channel, args):
 
 def main():
     args = parse_args()
-    if mpi_launch.needs_launch():
-        return mpi_launch.run_under_mpiexec(3, [sys.executable, os.path.abspath(__file__)] + sys.argv[1:])
+    if mpi.launch.needs_launch():
+        return mpi.launch.run_under_mpiexec(3, [sys.executable, os.path.abspath(__file__)] + sys.argv[1:])
     from mpi4py import MPI
 
-    import mpi_protocol
-
-    channel = mpi_protocol.Channel(MPI.COMM_WORLD)
+    channel = mpi.protocol.Channel(MPI.COMM_WORLD)
     try:
         (master if channel.rank == 0 else worker)(channel, args)
     except BaseException:  # one rank failing must not leave the others waiting

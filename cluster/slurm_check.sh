@@ -148,9 +148,9 @@ export PATH=$(dirname "$python"):$PATH
 
 # Slurm's pmi2 plugin takes each PMI-1 request from a single read of at most 1024 bytes; a longer line
 # is parsed as two requests and the ranks abort in MPI_Init, or wait there for ever. train.py keeps its
-# lines short (mpi_launch.start_mpi); should one outgrow the read again, stop at its first sign and say so.
+# lines short (mpi/rank.py's start_mpi); should one outgrow the read again, stop at its first sign and say so.
 misread_by_slurm() { grep -q "mpi/pmi2: value not properly terminated\|mpi/pmi2: request not begin with" "$1"; }
-misread="Slurm's pmi2 plugin misread a PMI request longer than its 1024-byte read (see mpi_launch.start_mpi)"
+misread="Slurm's pmi2 plugin misread a PMI request longer than its 1024-byte read (see start_mpi in mpi/rank.py)"
 
 wait_for_job() {  # JOBID [OUTPUT]: until it has left the queue (sbatch --wait polls only every few seconds);
                   # status 10, the job cancelled, as soon as OUTPUT shows Slurm misreading a request

@@ -4,6 +4,7 @@ the uninterrupted one for every optimizer and layout."""
 
 import contextlib
 import copy
+import glob
 import hashlib
 import json
 import os
@@ -18,6 +19,8 @@ import pytest
 
 import run_files
 from conftest import ROOT, assert_one_line_usage_error, comparable, load, run_train, train_command
+import training.evolution
+import training.settings
 
 GAME = "cartpole_swingup"
 QUICK = [GAME, "-n", "2", "-t", "4", "-e", "1", "--eval_episodes", "2", "--sigma_init", "0.5"]
@@ -86,8 +89,9 @@ def test_a_pickle_that_runs_a_command_is_refused_everywhere_and_runs_nothing(tmp
 def test_no_reader_of_train_model_or_plot_progress_imports_pickle():
     """The payload class is gone for good: no module that reads a file of log/ can unpickle (the MPI channel
     pickles messages between the ranks of one job, never a file; legacy_checkpoint.py does, when asked)."""
-    for module in ("train.py", "model.py", "plot_progress.py", "run_files.py", "cli.py", "run_log.py", "config.py",
-                   "es.py", "plain_state.py", "landscape.py", "mpi_launch.py"):
+    readers = ["train.py", "model.py", "plot_progress.py", "run_files.py", "cli.py", "config.py", "es.py", "plain_state.py",
+               "landscape.py", "mpi/rank.py", "mpi/launch.py"] + glob.glob(os.path.join(ROOT, "training", "*.py"))
+    for module in readers:
         with open(os.path.join(ROOT, module), encoding="utf-8") as stream:
             source = stream.read()
         assert "import pickle" not in source and "allow_pickle=True" not in source and "np.load(" not in source, module
@@ -160,11 +164,9 @@ def test_every_damaged_or_foreign_checkpoint_is_refused_in_one_line(tmp_path, sa
 
 
 def test_an_old_checkpoint_converts_only_when_trusted_and_then_resumes_as_the_uninterrupted_run(tmp_path, saved_run):
-    import train
-
     log_dir, checkpoint, straight = saved_run
-    settings = train.settings_from_checkpoint(checkpoint["settings"])
-    evolution = train.Evolution.from_state(settings, train.game_of(settings), checkpoint["evolution"])
+    settings = training.settings.settings_from_checkpoint(checkpoint["settings"])
+    evolution = training.evolution.Evolution.from_state(settings, training.settings.game_of(settings), checkpoint["evolution"])
     old = legacy_bytes(dict(checkpoint, evolution=pickle.dumps(evolution)))
     legacy = tmp_path / (NAME + run_files.LEGACY_CHECKPOINT_SUFFIX)
     assert_refused_before_any_rank(resume_with(tmp_path, old, log_dir, legacy.name), "old pickle format")

@@ -11,6 +11,8 @@ import sys
 
 import pytest
 
+import mpi.launch
+import mpi.rank
 from conftest import (NETNS_HOSTS, ROOT, assert_one_line_usage_error, comparable, load, namespace_cluster, run_train,
                       script_command)
 
@@ -115,30 +117,26 @@ def test_hydra_host_file_that_cannot_be_read_is_a_one_line_error(tmp_path):
 
 def test_an_outer_mpiexecs_placement_is_read_from_its_command_line(tmp_path):
     """What `mpirun ... -np 1 python train.py` passes on to the relaunch: hosts, launcher, paths made absolute."""
-    import mpi_launch
-
     (tmp_path / "hosts").write_text("a:2\nb\n")
     arguments = ["-genv", "X", "1", "-np", "1", "-f", "hosts", "-launcher", "ssh", "-launcher-exec", "bin/ssh",
                  "-ppn", "2", "python", os.path.join(ROOT, "train.py"), "cartpole_swingup", "-f", "ignored"]
-    assert mpi_launch._placement_options(arguments, str(tmp_path)) == [
+    assert mpi.launch._placement_options(arguments, str(tmp_path)) == [
         "-f", str(tmp_path / "hosts"), "-launcher", "ssh", "-launcher-exec", str(tmp_path / "bin/ssh"), "-ppn", "2"]
-    assert mpi_launch._placement_options(["-n", "1", "--host", "a,b", "python", "train.py"], str(tmp_path)) == [
+    assert mpi.launch._placement_options(["-n", "1", "--host", "a,b", "python", "train.py"], str(tmp_path)) == [
         "-hosts", "a,b"]
-    assert mpi_launch._placement_options(["-np", "1", "python", "train.py"], str(tmp_path)) == []
-    with pytest.raises(mpi_launch.LaunchError, match="cannot read hostfile"):
-        mpi_launch._placement_options(["-f", "missing", "python", "train.py"], str(tmp_path))
+    assert mpi.launch._placement_options(["-np", "1", "python", "train.py"], str(tmp_path)) == []
+    with pytest.raises(mpi.launch.LaunchError, match="cannot read hostfile"):
+        mpi.launch._placement_options(["-f", "missing", "python", "train.py"], str(tmp_path))
 
 
 @pytest.mark.parametrize("text, fragment", [("", "names no host"), ("h1:0\n", "is not `host` or `host:slots`"),
                                             ("root:x:0:0\n", "line 1"), ("\xff", "not text")])
 def test_hostfiles_mpiexec_would_choke_on_are_refused(tmp_path, text, fragment):
-    import mpi_launch
-
     (tmp_path / "hosts").write_bytes(text.encode("latin-1"))
-    with pytest.raises(mpi_launch.LaunchError, match=fragment.replace("`", ".")):
-        mpi_launch.read_hostfile(str(tmp_path / "hosts"))
-    with pytest.raises(mpi_launch.LaunchError, match="not a regular file"):
-        mpi_launch.read_hostfile(str(tmp_path))
+    with pytest.raises(mpi.launch.LaunchError, match=fragment.replace("`", ".")):
+        mpi.launch.read_hostfile(str(tmp_path / "hosts"))
+    with pytest.raises(mpi.launch.LaunchError, match="not a regular file"):
+        mpi.launch.read_hostfile(str(tmp_path))
 
 
 def run_slurm_check(*arguments):
@@ -176,7 +174,7 @@ def test_slurm_across_the_hosts_trains_the_same_run(cluster, tmp_path):
     hosts, and MPI's bytes cross the h2-h3 link (where neither Slurm's nor Hydra's control traffic goes)."""
     output = run_slurm_check("--hosts", cluster, tmp_path / "slurm")
     assert slurm_layouts(output) == {mode: RANKS_PER_HOST for mode in ("srun", "sbatch", "alloc")}, output
-    # Under Slurm MPICH runs over libfabric (mpi_launch.start_mpi), whose start-up moves about 4 kB between two
+    # Under Slurm MPICH runs over libfabric (mpi.rank.start_mpi), whose start-up moves about 4 kB between two
     # workers' hosts, against UCX's 34 kB; an srun job that does not start MPI moves nothing across that link.
     crossed = int(output.split("srun: h2-h3 link carried ")[1].split()[0])
     assert crossed > 1024, output

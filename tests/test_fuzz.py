@@ -9,7 +9,7 @@ driver process (this file run as a script) that imports the command's module onc
 a child per case. The child runs the case as `python COMMAND.py ARGS` would: in the case's own
 directory, stdin from /dev/null, stdout and stderr to files, through cli.run_command(main) (train.py:
 train.main), exiting with its status; the driver keeps two children running at a time and kills
-one that outlives its time limit. The train.py child replaces mpi_launch.run_under_mpiexec by a
+one that outlives its time limit. The train.py child replaces mpi.launch.run_under_mpiexec by a
 stub that exits 99, so a value that check_settings lets through shows as a failure instead of
 starting an MPI run.
 
@@ -25,6 +25,7 @@ import stat
 import sys
 import time
 import traceback
+import mpi.launch
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(TESTS)
@@ -67,14 +68,13 @@ def _entry_point(command):
         plot_progress.plot_run(warm_up).savefig(io.BytesIO(), format="png", dpi=20)
         return lambda argv: cli.run_command(plot_progress.main, argv)
     if command == "train":
-        import mpi_launch
         import train
 
         def refuse_to_launch(*_args, **_kwargs):
             sys.stderr.write("check_settings let this through: an MPI run would start\n")
             return NOT_REFUSED_STATUS
 
-        mpi_launch.run_under_mpiexec = refuse_to_launch
+        mpi.launch.run_under_mpiexec = refuse_to_launch
 
         def no_process(*_args, **_kwargs):  # should train.py ever start its ranks another way
             raise RuntimeError("the fuzz lets no process start: check_settings let this through")

@@ -16,7 +16,12 @@ from conftest import MPIEXEC, ROOT, comparable, load, run_train
 import config
 import es
 import model
-import train
+import mpi.protocol
+import training.checks
+import training.dispatcher
+import training.evolution
+import training.settings
+import training.worker
 
 HOPPER = "bullet_hopper"
 # The hopper's recipe (pepg + clipup, linear, normalised, no alive bonus) at toy sizes; early
@@ -107,31 +112,31 @@ def test_the_bipeds_negative_fall_penalty_cancels_the_minus_100_of_its_falls():
 
 
 def test_the_progress_weight_moves_linearly_between_the_anneal_generations():
-    settings = train.parse_settings(["bullet_ant", "--progress_weight", "3", "--progress_weight_final", "1",
+    settings = training.settings.parse_settings(["bullet_ant", "--progress_weight", "3", "--progress_weight_final", "1",
                                      "--progress_anneal_start", "10", "--progress_anneal_end", "20"])
-    weights = [train.training_progress_weight(settings, generation) for generation in (0, 10, 15, 20, 99)]
+    weights = [training.evolution.training_progress_weight(settings, generation) for generation in (0, 10, 15, 20, 99)]
     assert weights == [3.0, 3.0, 2.0, 1.0, 1.0]
-    constant = train.parse_settings(["bullet_ant", "--recipe", "0", "--progress_weight", "3"])
-    assert train.training_progress_weight(constant, 99) == 3.0
+    constant = training.settings.parse_settings(["bullet_ant", "--recipe", "0", "--progress_weight", "3"])
+    assert training.evolution.training_progress_weight(constant, 99) == 3.0
 
 
 def test_the_training_cap_moves_on_the_shaping_schedule_and_caps_the_episodes():
-    settings = train.parse_settings(HOPPER_QUICK + ["-t", "2", "--train_max_steps", "4", "--train_max_steps_final", "12",
+    settings = training.settings.parse_settings(HOPPER_QUICK + ["-t", "2", "--train_max_steps", "4", "--train_max_steps_final", "12",
                                                     "--progress_anneal_start", "10", "--progress_anneal_end", "20"])
-    caps = [train.training_max_steps(settings, generation) for generation in (0, 10, 13, 15, 20, 99)]
+    caps = [training.evolution.training_max_steps(settings, generation) for generation in (0, 10, 13, 15, 20, 99)]
     assert caps == [4, 4, 6, 8, 12, 12]
-    assert train.training_max_steps(train.parse_settings([HOPPER, "--train_max_steps", "7"]), 99) == 7
-    assert train.training_max_steps(train.parse_settings([HOPPER, "--recipe", "0"]), 99) is None
-    game = train.game_of(settings)
-    evolution = train.new_evolution(settings, game)
+    assert training.evolution.training_max_steps(training.settings.parse_settings([HOPPER, "--train_max_steps", "7"]), 99) == 7
+    assert training.evolution.training_max_steps(training.settings.parse_settings([HOPPER, "--recipe", "0"]), 99) is None
+    game = training.settings.game_of(settings)
+    evolution = training.evolution.new_evolution(settings, game)
     policy, env = model.make_model(game), model.make_env(game)
     digest = evolution.state_digest()
     for generation, cap in ((0, 4), (15, 8), (40, 12)):
-        result = train.run_job(1, settings, game, evolution, policy, env,
-                               train.mpi_protocol.Job(generation, 0, 2, 1, False, -1, digest), 0.0)
+        result = training.worker.run_job(1, settings, game, evolution, policy, env,
+                               mpi.protocol.Job(generation, 0, 2, 1, False, -1, digest), 0.0)
         assert result.steps == (cap, cap)  # a random hopper stands longer than 12 steps
-        evaluation = train.run_job(1, settings, game, evolution, policy, env,
-                                   train.mpi_protocol.Job(generation, 0, 1, 1, True, -1, digest), 0.0)
+        evaluation = training.worker.run_job(1, settings, game, evolution, policy, env,
+                                   mpi.protocol.Job(generation, 0, 1, 1, True, -1, digest), 0.0)
         assert evaluation.steps[0] > 12  # evaluations play the env's whole episode
 
 
@@ -172,34 +177,34 @@ def test_clipup_optimizers_climb_a_quadratic_and_restore_exactly(optimizer):
 
 
 def test_the_recipe_fills_what_the_command_line_does_not_give():
-    settings = train.parse_settings([HOPPER, "-n", "2", "-t", "16"])
+    settings = training.settings.parse_settings([HOPPER, "-n", "2", "-t", "16"])
     recipe = config.TRAINING_RECIPES[HOPPER]
     assert (settings.optimizer, settings.hidden, settings.obs_norm, settings.remove_alive_bonus) == (
         recipe["optimizer"], recipe["hidden"], True, 1.0)
     assert settings.update_rule == "clipup" and settings.run_name == "bullet_hopper-h0.pepg.1.32"
-    given = train.parse_settings([HOPPER, "--obs_norm", "0", "--hidden", "64,32", "--learning_rate", "0.02"])
+    given = training.settings.parse_settings([HOPPER, "--obs_norm", "0", "--hidden", "64,32", "--learning_rate", "0.02"])
     assert (given.obs_norm, given.hidden, given.learning_rate, given.update_rule) == (False, "64,32", 0.02, "clipup")
-    estool_network = train.parse_settings([HOPPER, "--hidden", "game"])
-    assert estool_network.hidden is None and train.game_of(estool_network) is config.get_game(HOPPER)
+    estool_network = training.settings.parse_settings([HOPPER, "--hidden", "game"])
+    assert estool_network.hidden is None and training.settings.game_of(estool_network) is config.get_game(HOPPER)
     assert estool_network.run_name == "bullet_hopper.pepg.1.32"
     # Another optimizer takes the recipe's game settings but none of its optimizer's.
-    other = train.parse_settings([HOPPER, "-o", "cma"])
+    other = training.settings.parse_settings([HOPPER, "-o", "cma"])
     assert other.obs_norm and other.hidden == "0" and other.update_rule is None and other.sigma_decay is None
     # The biped's recipe cancels BipedalWalker's -100 for a fall in training (a negative --fall_penalty).
-    biped = train.parse_settings(["biped", "-n", "2", "-t", "16"])
+    biped = training.settings.parse_settings(["biped", "-n", "2", "-t", "16"])
     assert (biped.fall_penalty, biped.sigma_init, biped.run_name) == (-100.0, 0.2, "biped-h0.pepg.1.32")
     # Games without a recipe keep the global defaults, estool's network included.
-    plain = train.parse_settings(["cartpole_swingup"])
+    plain = training.settings.parse_settings(["cartpole_swingup"])
     assert not plain.obs_norm and plain.hidden is None and plain.run_name == "cartpole_swingup.cma.1.32"
     # --recipe 0: a game with a recipe gets those defaults too.
-    without = train.parse_settings([HOPPER, "--recipe", "0"])
-    assert dataclasses.replace(without, recipe=True) == train.Settings(game=HOPPER)
-    assert without.run_name == "bullet_hopper.cma.1.32" and train.game_of(without) is config.get_game(HOPPER)
+    without = training.settings.parse_settings([HOPPER, "--recipe", "0"])
+    assert dataclasses.replace(without, recipe=True) == training.settings.Settings(game=HOPPER)
+    assert without.run_name == "bullet_hopper.cma.1.32" and training.settings.game_of(without) is config.get_game(HOPPER)
     # The named ant trains the ant's recipe without estool's time input (AntBulletEnv-v0 never had one) and with
     # a narrower search.
-    ant, ant_by_id = train.parse_settings(["bullet_ant", "-n", "2", "-t", "64"]), train.parse_settings(
+    ant, ant_by_id = training.settings.parse_settings(["bullet_ant", "-n", "2", "-t", "64"]), training.settings.parse_settings(
         ["AntBulletEnv-v0", "-n", "2", "-t", "64"])
-    assert ant.run_name == "bullet_ant-h0-notime.pepg.1.128" and train.game_of(ant).time_factor == 0
+    assert ant.run_name == "bullet_ant-h0-notime.pepg.1.128" and training.settings.game_of(ant).time_factor == 0
     assert (ant.sigma_init, ant_by_id.sigma_init) == (0.03, 0.04)
     assert dataclasses.replace(ant, game="AntBulletEnv-v0", time_input=None, sigma_init=0.04) == ant_by_id
 
@@ -208,8 +213,8 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     import numpy as np
 
     def rates(*flags):
-        settings = train.parse_settings(["cartpole_swingup", "-o", "pepg", "--learning_rate", "0.04"] + list(flags))
-        evolution = train.new_evolution(settings, train.check_values(settings))
+        settings = training.settings.parse_settings(["cartpole_swingup", "-o", "pepg", "--learning_rate", "0.04"] + list(flags))
+        evolution = training.evolution.new_evolution(settings, training.checks.check_values(settings))
         seen = []
         for _ in range(4):
             evolution.candidates()
@@ -262,23 +267,23 @@ def test_a_pybullet_episode_does_not_depend_on_the_episode_its_env_played_before
     """Generation 1 of the hopper's recipe at population 8 (seed 2): candidate 6 scored -7.26 in a fresh env
     and -6.92 after candidate 3's episode, -6.81 after evaluation episode 0, before model.make_env settled
     pybullet's contacts on every reset (SettledBulletContacts). Now it scores the same after any of them."""
-    settings = train.parse_settings(HOPPER_QUICK + ["-s", "2", "-n", "2", "-t", "4"])
-    game = train.game_of(settings)
-    evolution = train.new_evolution(settings, game)
+    settings = training.settings.parse_settings(HOPPER_QUICK + ["-s", "2", "-n", "2", "-t", "4"])
+    game = training.settings.game_of(settings)
+    evolution = training.evolution.new_evolution(settings, game)
 
     def played(job, env):
-        return train.run_job(1, settings, game, evolution, policy, env, job, 0.0)
+        return training.worker.run_job(1, settings, game, evolution, policy, env, job, 0.0)
 
     policy, env = model.make_model(game), model.make_env(game)
     assert isinstance(env, model.SettledBulletContacts)
     digest = evolution.state_digest()
-    first = train.summarise(settings, [played(train.mpi_protocol.Job(0, index, 1, 1, False, -1, digest), env)
+    first = training.dispatcher.summarise(settings, [played(mpi.protocol.Job(0, index, 1, 1, False, -1, digest), env)
                                        for index in range(settings.popsize)])
     evolution.conclude(first.fitness, None, first.episode_cap, False, first.observation_stats)
     digest = evolution.state_digest()
 
     def job(index, evaluation=False):
-        return train.mpi_protocol.Job(1, index, 1, 1, evaluation, -1 if evaluation else evolution.episode_cap, digest)
+        return mpi.protocol.Job(1, index, 1, 1, evaluation, -1 if evaluation else evolution.episode_cap, digest)
 
     fresh = played(job(6), model.make_env(game)).episode_rewards
     for before in [job(index) for index in range(settings.popsize)] + [job(0, True), job(1, True)]:
@@ -369,10 +374,10 @@ def test_a_random_start_keeps_one_history_for_every_layout_and_across_a_resume(t
     params = load(tmp_path / "straight", name, ".json")["params"]
     assert params == load(tmp_path / "resumed", name, ".json")["params"]
     assert np.count_nonzero(params[:16 * 4]) == 16 * 4  # the first layer's weights: drawn, then moved
-    settings = train.parse_settings(hidden + ["-n", "2", "-t", "4", "-s", "1"])
-    other_seed = train.new_evolution(settings, train.game_of(settings)).optimizer.current_param()
-    settings = train.parse_settings(hidden + ["-n", "2", "-t", "4"])
-    this_seed = train.new_evolution(settings, train.game_of(settings)).optimizer.current_param()
+    settings = training.settings.parse_settings(hidden + ["-n", "2", "-t", "4", "-s", "1"])
+    other_seed = training.evolution.new_evolution(settings, training.settings.game_of(settings)).optimizer.current_param()
+    settings = training.settings.parse_settings(hidden + ["-n", "2", "-t", "4"])
+    this_seed = training.evolution.new_evolution(settings, training.settings.game_of(settings)).optimizer.current_param()
     assert np.count_nonzero(this_seed) == np.count_nonzero(other_seed) == 16 * 4  # the output layer starts at 0
     assert not np.array_equal(this_seed, other_seed)
 

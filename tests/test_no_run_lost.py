@@ -9,6 +9,7 @@ import pytest
 
 import run_files
 from conftest import ROOT, assert_one_line_usage_error, comparable, load, run_train, train_command
+import training.launcher
 
 GAME = "cartpole_swingup"
 QUICK = [GAME, "-n", "2", "-t", "4", "-e", "1", "--eval_episodes", "2", "--sigma_init", "0.5"]
@@ -59,19 +60,17 @@ def saved_run(tmp_path_factory):
 def test_the_launcher_counts_the_generations_of_the_mean_file_it_names(tmp_path, saved_run):
     """The launcher's message after a failure names NAME.json and the generation in it: the checkpoint's count when
     both are whole, and the file's own when a kill fell between the checkpoint and it (one generation behind)."""
-    import mpi_launch
-
     saved_dir, _ = saved_run
     current = str(saved_dir / (NAME + ".json"))
-    assert mpi_launch.generations_in_mean_file(current) == mpi_launch.saved_generations(
+    assert training.launcher.generations_in_mean_file(current) == training.launcher.saved_generations(
         str(saved_dir / (NAME + ".ckpt"))) == 2
     behind = load(saved_dir, NAME, ".json")
     behind["generation"] = 1
     run_files.write_json(str(tmp_path / "behind.json"), behind)
-    assert mpi_launch.generations_in_mean_file(str(tmp_path / "behind.json")) == 1
+    assert training.launcher.generations_in_mean_file(str(tmp_path / "behind.json")) == 1
     (tmp_path / "torn.json").write_bytes(open(current, "rb").read()[:100])
-    assert mpi_launch.generations_in_mean_file(str(tmp_path / "torn.json")) is None
-    assert mpi_launch.generations_in_mean_file(str(tmp_path / "missing.json")) is None
+    assert training.launcher.generations_in_mean_file(str(tmp_path / "torn.json")) is None
+    assert training.launcher.generations_in_mean_file(str(tmp_path / "missing.json")) is None
 
 
 def test_fresh_keeps_the_old_run_aside_until_the_new_one_has_a_generation(tmp_path):

@@ -18,6 +18,8 @@ import time
 import pytest
 
 from conftest import NETNS_HOSTS, ROOT, comparable, load, namespace_cluster, script_command
+import mpi.launch
+import mpi.rank
 
 ARGS = ["cartpole_swingup", "-o", "pepg", "-e", "1", "--eval_steps", "2", "--eval_episodes", "2"]
 LAYOUT = "h1:2\nh2:2\nh3:1\n"  # the master and rank 1 on h1, ranks 2 and 3 on h2, rank 4 alone on h3
@@ -123,7 +125,7 @@ def rank_pid(log_dir, rank, timeout=30):
 
 
 def orphaned_watchers():
-    """Rank watchers (mpi_launch.watch_this_rank) whose rank is gone: they should have ended with it."""
+    """Rank watchers (mpi.rank.watch_this_rank) whose rank is gone: they should have ended with it."""
     left = {}
     for pid, command in processes_mentioning("ended without a word").items():
         watched = re.search(r"\(pid ([0-9]+)\)", command)
@@ -183,8 +185,8 @@ def test_a_killed_worker_is_named_with_what_is_saved_and_what_continues(tmp_path
 
 WATCHED_RANK = """
 import sys, time
-import mpi_launch
-mpi_launch.watch_this_rank(int(sys.argv[1]))
+import mpi.rank
+mpi.rank.watch_this_rank(int(sys.argv[1]))
 print("watched", flush=True)
 time.sleep(60)
 """
@@ -193,9 +195,7 @@ time.sleep(60)
 def test_the_rank_named_is_the_one_whose_watcher_saw_it_go_first():
     """Each watcher's note says when it saw its rank go; the launcher names the earliest, not the first to arrive
     (mpiexec forwards the ranks' output in no set order when it ends the others at once)."""
-    import mpi_launch
-
-    outcome = mpi_launch.LaunchOutcome(hydra_exit="killed, signal 9")
+    outcome = mpi.launch.LaunchOutcome(hydra_exit="killed, signal 9")
     for rank in (3, 1):  # rank 3 killed first, its note read last
         process = subprocess.Popen([sys.executable, "-c", WATCHED_RANK, str(rank)], cwd=ROOT, stdout=subprocess.PIPE,
                                    stderr=subprocess.PIPE, text=True)
@@ -204,7 +204,7 @@ def test_the_rank_named_is_the_one_whose_watcher_saw_it_go_first():
         process.kill()
         process.wait()
         note = process.stderr.read()  # the watcher holds the pipe until it has spoken
-        gone = mpi_launch.rank_gone(note.strip())
+        gone = mpi.rank.rank_gone(note.strip())
         assert gone and gone[0] == rank and killed_at - 1 < gone[3] < time.time(), note
         outcome.gone.insert(0, gone)
         time.sleep(0.05)

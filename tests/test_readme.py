@@ -5,7 +5,7 @@ import re
 
 import config
 from conftest import ROOT
-import train
+import training.settings
 
 
 
@@ -23,11 +23,11 @@ def test_every_train_flag_is_in_the_flags_table_with_its_default():
     table = text[text.index("## train.py flags"):text.index("## model.py")]
     rows = {re.match(r"\| `([^`]+)`", line).group(1): line for line in table.splitlines() if line.startswith("| `")}
     flags_in_table = {flag.strip() for names in rows for flag in names.split(",")}
-    parser = train.build_parser()
+    parser = training.settings.build_parser()
     for action in parser._actions[1:]:  # after --help
         long_flag = action.option_strings[-1] if action.option_strings else action.dest.upper()
         assert long_flag in flags_in_table, long_flag
-    settings = train.Settings(game="cartpole_swingup")
+    settings = training.settings.Settings(game="cartpole_swingup")
     for names, line in rows.items():
         flag = names.split(",")[-1].strip()
         if flag.startswith("--"):
@@ -40,4 +40,4 @@ def test_every_train_flag_is_in_the_flags_table_with_its_default():
 def test_every_recipe_is_in_the_readme_as_its_flags():
     text = readme()
     for game_name in config.TRAINING_RECIPES:
-        assert "| `%s` | `%s` |" % (game_name, train.recipe_flags(game_name)) in text
+        assert "| `%s` | `%s` |" % (game_name, training.settings.recipe_flags(game_name)) in text

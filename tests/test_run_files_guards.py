@@ -11,6 +11,7 @@ import pytest
 
 import run_files
 from conftest import ROOT, assert_one_line_usage_error, run_script, run_train, start_train
+import training.checks
 
 GAME = "cartpole_swingup"
 SMALL = [GAME, "-o", "pepg", "-n", "1", "-t", "4", "--eval_episodes", "2"]
@@ -160,9 +161,7 @@ def test_a_lock_path_that_is_not_a_plain_file_is_refused_and_what_it_points_to_u
 
 
 def test_run_names_ending_like_a_run_file_are_refused_and_leave_the_run_alone(tmp_path):
-    import train
-
-    endings = train.reserved_run_name_endings()
+    endings = training.checks.reserved_run_name_endings()
     checkpoint_ending = "." + run_files.SUFFIXES["checkpoint"].split(".")[1]  # whatever the checkpoint is called
     assert {".json", ".best", ".hist", ".log", ".rows", ".lock", ".replaced", checkpoint_ending} <= set(endings)
     log_dir = tmp_path / "log"

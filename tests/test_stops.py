@@ -17,6 +17,7 @@ import time
 import pytest
 
 import run_files
+import mpi.launch
 from conftest import (ROOT, assert_one_line_usage_error, default_stop_signals, load, run_train, start_train,
                       train_command)
 
@@ -127,15 +128,13 @@ def test_a_killed_worker_ends_the_run_in_one_line_and_none_of_mpiexecs_block(tmp
 
 def chatter_through_the_reader(text, said_first=None):
     """What the launcher's reader of mpiexec's output forwards of `text`, after a rank's line `said_first`."""
-    import mpi_launch
-
-    outcome = mpi_launch.LaunchOutcome()
+    outcome = mpi.launch.LaunchOutcome()
     if said_first is not None:
         outcome.errors.append(said_first)
     read_end, write_end = os.pipe()
     forwarded = io.BytesIO()
-    reader = mpi_launch._OutputReader(os.fdopen(read_end, "rb"), forwarded, lambda line: False,
-                                      mpi_launch._MpiChatter(outcome))
+    reader = mpi.launch._OutputReader(os.fdopen(read_end, "rb"), forwarded, lambda line: False,
+                                      mpi.launch._MpiChatter(outcome))
     with os.fdopen(write_end, "wb") as pipe:
         pipe.write(text.encode())
     reader.thread.join(10)

@@ -9,6 +9,12 @@ import time
 import pytest
 
 from conftest import MPIEXEC, ROOT, comparable, load, run_train, start_train, train_command
+import mpi.protocol
+import mpi.rank
+import training.dispatcher
+import training.evolution
+import training.record
+import training.settings
 
 GAME = "cartpole_swingup"
 QUICK = ["-e", "1", "--eval_steps", "2", "--eval_episodes", "2", "--sigma_init", "0.5"]
@@ -69,17 +75,14 @@ def test_candidates_batched_in_messages_give_the_history_of_one_a_message(tmp_pa
 
 
 def test_a_message_carries_several_candidates_only_when_episodes_are_short():
-    import mpi_protocol
-    import train
-
-    settings = train.parse_settings([GAME, "-n", "64", "-t", "4"])
+    settings = training.settings.parse_settings([GAME, "-n", "64", "-t", "4"])
 
     def first_batches(workers, candidate_s):
-        dispatcher = train.JobDispatcher(None, range(1, workers + 1), settings)
+        dispatcher = training.dispatcher.JobDispatcher(None, range(1, workers + 1), settings)
         dispatcher.candidate_s[False] = candidate_s
         dispatcher.ungiven = settings.popsize
         dispatcher.first_round_share = -(-settings.popsize // workers)
-        job = mpi_protocol.Job(0, 0, settings.popsize, 1, False, -1, "digest")
+        job = mpi.protocol.Job(0, 0, settings.popsize, 1, False, -1, "digest")
         return dispatcher.batch_size(job)
 
     assert first_batches(64, 0.04) == 4  # 64 workers, 40 ms episodes: an even share of the generation at once
@@ -87,17 +90,15 @@ def test_a_message_carries_several_candidates_only_when_episodes_are_short():
     assert first_batches(64, 1.0) == 1  # long episodes: one candidate a message, the load is balanced by demand
     assert first_batches(2, 0.03) == 1  # 2 workers: rank 0 is idle anyway
     assert first_batches(2, 1e-5) == 128  # trivial episodes: the whole share in one message
-    dispatcher = train.JobDispatcher(None, range(1, 65), settings)
-    assert dispatcher.batch_size(mpi_protocol.Job(0, 0, 256, 1, False, -1, "digest")) == 1  # nothing measured yet
+    dispatcher = training.dispatcher.JobDispatcher(None, range(1, 65), settings)
+    assert dispatcher.batch_size(mpi.protocol.Job(0, 0, 256, 1, False, -1, "digest")) == 1  # nothing measured yet
 
 
 def test_a_split_job_keeps_every_field_but_where_it_starts_and_how_many():
     import dataclasses
-    import mpi_protocol
-
     # Every field set to a value of its own, so one that Job.split forgets would come out as its default
-    values = {field.name: "value of %s" % field.name for field in dataclasses.fields(mpi_protocol.Job)}
-    job = mpi_protocol.Job(**dict(values, index=10, count=7))
+    values = {field.name: "value of %s" % field.name for field in dataclasses.fields(mpi.protocol.Job)}
+    job = mpi.protocol.Job(**dict(values, index=10, count=7))
     first, rest = job.split(3)
     assert dataclasses.asdict(first) == dict(values, index=10, count=3)
     assert dataclasses.asdict(rest) == dict(values, index=13, count=4)
@@ -105,27 +106,24 @@ def test_a_split_job_keeps_every_field_but_where_it_starts_and_how_many():
 
 
 def test_once_every_job_is_given_the_master_waits_at_a_share_of_the_generation():
-    import mpi_protocol
-    import train
-
-    pace = mpi_protocol.PollPace()
-    assert pace.ceiling_s() == mpi_protocol.POLL_SLEEP_MAX_S
+    pace = mpi.protocol.PollPace()
+    assert pace.ceiling_s() == mpi.protocol.POLL_SLEEP_MAX_S
     pace.sleep_s = 0.002
     pace.found()
     assert pace.sleep_s == 0.001  # a message may hold a worker up: look again sooner
     started = time.monotonic()
-    pace.unhurried(started - 0.002, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
-    assert pace.ceiling_s() == mpi_protocol.POLL_SLEEP_MIN_S  # trivial generations: no sleep may hold them up
-    pace.unhurried(started - 0.002, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S, expected_s=0.4)
+    pace.unhurried(started - 0.002, training.dispatcher.GATHER_LATENCY_SHARE, training.dispatcher.GATHER_SLEEP_MAX_S)
+    assert pace.ceiling_s() == mpi.protocol.POLL_SLEEP_MIN_S  # trivial generations: no sleep may hold them up
+    pace.unhurried(started - 0.002, training.dispatcher.GATHER_LATENCY_SHARE, training.dispatcher.GATHER_SLEEP_MAX_S, expected_s=0.4)
     assert 0.008 <= pace.ceiling_s() <= 0.0081  # the last generation took 0.4 s: 2% of that
-    pace.unhurried(started - 10.0, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
-    assert pace.ceiling_s() == train.GATHER_SLEEP_MAX_S  # 2% of 10 s is more than the most it may sleep
-    pace.unhurried(started - 0.6, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
+    pace.unhurried(started - 10.0, training.dispatcher.GATHER_LATENCY_SHARE, training.dispatcher.GATHER_SLEEP_MAX_S)
+    assert pace.ceiling_s() == training.dispatcher.GATHER_SLEEP_MAX_S  # 2% of 10 s is more than the most it may sleep
+    pace.unhurried(started - 0.6, training.dispatcher.GATHER_LATENCY_SHARE, training.dispatcher.GATHER_SLEEP_MAX_S)
     assert 0.012 <= pace.ceiling_s() <= 0.013  # 2% of the 0.6 s the generation has run
     pace.sleep_s = 0.011
     pace.sleep()
-    assert pace.sleep_s == pytest.approx(pace.ceiling_s(), abs=1e-3) and pace.sleep_s > mpi_protocol.POLL_SLEEP_MAX_S
-    pace.unhurried(time.monotonic(), train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S)
+    assert pace.sleep_s == pytest.approx(pace.ceiling_s(), abs=1e-3) and pace.sleep_s > mpi.protocol.POLL_SLEEP_MAX_S
+    pace.unhurried(time.monotonic(), training.dispatcher.GATHER_LATENCY_SHARE, training.dispatcher.GATHER_SLEEP_MAX_S)
     began = time.monotonic()
     pace.sleep()
     assert time.monotonic() - began < 0.005  # a sleep never outlasts the ceiling of the moment
@@ -133,30 +131,27 @@ def test_once_every_job_is_given_the_master_waits_at_a_share_of_the_generation()
     pace.found()
     assert pace.sleep_s == sleep_before_found  # only the last result ends the generation: a result changes no pace
     pace.hurried()
-    assert pace.sleep_s == mpi_protocol.POLL_SLEEP_MAX_S and pace.ceiling_s() == mpi_protocol.POLL_SLEEP_MAX_S
+    assert pace.sleep_s == mpi.protocol.POLL_SLEEP_MAX_S and pace.ceiling_s() == mpi.protocol.POLL_SLEEP_MAX_S
     pace.found()
-    assert pace.sleep_s == mpi_protocol.POLL_SLEEP_MAX_S / 2
+    assert pace.sleep_s == mpi.protocol.POLL_SLEEP_MAX_S / 2
 
 
 def test_a_long_gather_sleeps_through_its_quiet_stretch_in_halves(monkeypatch):
-    import mpi_protocol
-    import train
-
-    pace = mpi_protocol.PollPace()
+    pace = mpi.protocol.PollPace()
     clock = [100.0]
-    monkeypatch.setattr(mpi_protocol.time, "monotonic", lambda: clock[0])
-    monkeypatch.setattr(mpi_protocol.time, "sleep", lambda seconds: clock.__setitem__(0, clock[0] + seconds))
-    pace.unhurried(100.0, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S, 0.8, quiet_s=0.8,
-                   quiet_max_s=train.GATHER_QUIET_SLEEP_MAX_S)
+    monkeypatch.setattr(mpi.protocol.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(mpi.protocol.time, "sleep", lambda seconds: clock.__setitem__(0, clock[0] + seconds))
+    pace.unhurried(100.0, training.dispatcher.GATHER_LATENCY_SHARE, training.dispatcher.GATHER_SLEEP_MAX_S, 0.8, quiet_s=0.8,
+                   quiet_max_s=training.dispatcher.GATHER_QUIET_SLEEP_MAX_S)
     wakes = []
     while clock[0] < 100.8:
         pace.sleep()
         wakes.append(round(clock[0] - 100.0, 4))
     # Half the time left to 0.8 s each (0.4 capped at 0.25), until that is no more than the usual 2% of 0.8 s.
     assert wakes[:5] == [0.25, 0.5, 0.65, 0.725, 0.7625] and len(wakes) < 20, wakes
-    assert max(later - earlier for earlier, later in zip(wakes, wakes[1:])) <= train.GATHER_QUIET_SLEEP_MAX_S
+    assert max(later - earlier for earlier, later in zip(wakes, wakes[1:])) <= training.dispatcher.GATHER_QUIET_SLEEP_MAX_S
     # Without the quiet stretch the same wait wakes once every 2% of 0.8 s
-    pace.unhurried(100.8, train.GATHER_LATENCY_SHARE, train.GATHER_SLEEP_MAX_S, 0.8)
+    pace.unhurried(100.8, training.dispatcher.GATHER_LATENCY_SHARE, training.dispatcher.GATHER_SLEEP_MAX_S, 0.8)
     pace.sleep_s = 0.016
     steady = 0
     while clock[0] < 101.6:
@@ -168,23 +163,21 @@ def test_a_long_gather_sleeps_through_its_quiet_stretch_in_halves(monkeypatch):
 
 
 def test_after_a_message_a_wait_looks_again_before_it_sleeps(monkeypatch):
-    import mpi_protocol
-
-    pace, slept = mpi_protocol.PollPace(), []
+    pace, slept = mpi.protocol.PollPace(), []
     monkeypatch.setattr(pace, "sleep", lambda: slept.append(pace.sleep_s))
-    looks = iter([None, "first"] + [None] * mpi_protocol.LOOKS_AFTER_FOUND + ["second"]
-                 + [None] * (mpi_protocol.LOOKS_AFTER_FOUND + 1) + ["third"])
-    assert mpi_protocol.wait_for(lambda: next(looks), pace=pace) == "first" and len(slept) == 1
+    looks = iter([None, "first"] + [None] * mpi.protocol.LOOKS_AFTER_FOUND + ["second"]
+                 + [None] * (mpi.protocol.LOOKS_AFTER_FOUND + 1) + ["third"])
+    assert mpi.protocol.wait_for(lambda: next(looks), pace=pace) == "first" and len(slept) == 1
     # MPICH shows about one arrived message a look: the next ones come into view within a few looks
-    assert mpi_protocol.wait_for(lambda: next(looks), pace=pace) == "second" and len(slept) == 1
-    assert mpi_protocol.wait_for(lambda: next(looks), pace=pace) == "third" and len(slept) == 2
+    assert mpi.protocol.wait_for(lambda: next(looks), pace=pace) == "second" and len(slept) == 1
+    assert mpi.protocol.wait_for(lambda: next(looks), pace=pace) == "third" and len(slept) == 2
 
 
 GENERATIONS_FAULTS = """
 import resource, sys
 import numpy as np
-import es, mpi_launch
-if sys.argv[1] == "keep" and not mpi_launch.keep_freed_memory():
+import es, mpi.rank
+if sys.argv[1] == "keep" and not mpi.rank.keep_freed_memory():
     sys.exit("no mallopt")
 optimizer = es.PEPG(641, popsize=256, seed=3)
 def generation():
@@ -215,13 +208,11 @@ def test_a_rank_keeps_the_memory_a_generation_frees_for_the_next():
 def test_the_tables_are_rewritten_at_most_once_a_second_during_a_run_and_whole_at_its_stop(tmp_path, monkeypatch):
     import json
 
-    import train
-
-    settings = train.parse_settings([GAME, "--log_dir", str(tmp_path)])
-    game = train.game_of(settings)
-    record, evolution = train.RunRecord(settings, game), train.new_evolution(settings, game)
+    settings = training.settings.parse_settings([GAME, "--log_dir", str(tmp_path)])
+    game = training.settings.game_of(settings)
+    record, evolution = training.record.RunRecord(settings, game), training.evolution.new_evolution(settings, game)
     clock = [1000.0]
-    monkeypatch.setattr(train.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(training.record.time, "monotonic", lambda: clock[0])
 
     def rows_on_disk():
         with open(record.paths["history"]) as stream:
@@ -241,20 +232,18 @@ def test_the_tables_are_rewritten_at_most_once_a_second_during_a_run_and_whole_a
 
 def test_the_generation_digest_sees_one_changed_bit_anywhere():
     import numpy as np
-    import train
-
     candidates = np.random.default_rng(0).standard_normal((256, 641))
     mean = candidates.mean(axis=0)
-    digest = train.arrays_digest(candidates, mean)
-    assert train.arrays_digest(np.asfortranarray(candidates), mean.copy()) == digest  # the values, not the layout
-    assert train.arrays_digest(mean, candidates) != digest
+    digest = training.evolution.arrays_digest(candidates, mean)
+    assert training.evolution.arrays_digest(np.asfortranarray(candidates), mean.copy()) == digest  # the values, not the layout
+    assert training.evolution.arrays_digest(mean, candidates) != digest
     for row, column in ((0, 0), (17, 300), (255, 640)):
         drifted = candidates.copy()
         drifted[row, column] = np.nextafter(drifted[row, column], np.inf)  # one ulp: a BLAS build's difference
-        assert train.arrays_digest(drifted, mean) != digest
+        assert training.evolution.arrays_digest(drifted, mean) != digest
     drifted_mean = mean.copy()
     drifted_mean[5] = np.nextafter(drifted_mean[5], -np.inf)
-    assert train.arrays_digest(candidates, drifted_mean) != digest
+    assert training.evolution.arrays_digest(candidates, drifted_mean) != digest
 
 
 # 1.6: the master's heartbeat comes before the Resync; pepg: its digest reads the noise, not the population
@@ -310,23 +299,20 @@ def test_evaluations_ignore_arrival_order_and_a_nan_one_is_never_the_best():
     import numpy as np
 
     import es
-    import mpi_protocol
-    import train
-
-    settings = train.parse_settings([GAME, "-n", "1", "-t", "2"])
+    settings = training.settings.parse_settings([GAME, "-n", "1", "-t", "2"])
     rewards = np.random.default_rng(0).normal(100.0, 30.0, 32)
-    results = [mpi_protocol.Result(0, index, False, ((1.0,),), (10,), 0.0, 0.0) for index in range(2)]
+    results = [mpi.protocol.Result(0, index, False, ((1.0,),), (10,), 0.0, 0.0) for index in range(2)]
     # Evaluation episodes singly and in batches, as the dispatcher may send them.
-    results += [mpi_protocol.Result(0, index, True, ((rewards[index],),), (10,), 0.0, 0.0) for index in range(16)]
-    results += [mpi_protocol.Result(0, first, True, tuple((rewards[index],) for index in range(first, first + 4)),
+    results += [mpi.protocol.Result(0, index, True, ((rewards[index],),), (10,), 0.0, 0.0) for index in range(16)]
+    results += [mpi.protocol.Result(0, first, True, tuple((rewards[index],) for index in range(first, first + 4)),
                                     (10,) * 4, 0.0, 0.0) for first in range(16, 32, 4)]
     scores = set()
     for seed in range(50):
         order = np.random.default_rng(seed).permutation(len(results))
-        scores.add(float(np.mean(train.summarise(settings, [results[i] for i in order]).eval_rewards)))
+        scores.add(float(np.mean(training.dispatcher.summarise(settings, [results[i] for i in order]).eval_rewards)))
     assert len(scores) == 1
 
-    evolution = train.Evolution(es.make_optimizer("cma", 6, 8, seed=1))
+    evolution = training.evolution.Evolution(es.make_optimizer("cma", 6, 8, seed=1))
     evolution.conclude(np.arange(8.0), float("nan"), -1, retrain=True)
     assert evolution.best_eval_score is None
     evolution.conclude(np.arange(8.0), 5.0, -1, retrain=True)
@@ -334,14 +320,12 @@ def test_evaluations_ignore_arrival_order_and_a_nan_one_is_never_the_best():
 
 
 def test_a_checkpoint_from_before_a_setting_existed_resumes_with_its_default():
-    import train
-
-    saved = dict(vars(train.parse_settings([GAME, "-n", "3", "--retrain"])))
+    saved = dict(vars(training.settings.parse_settings([GAME, "-n", "3", "--retrain"])))
     del saved["job_timeout"]  # as written by a version without the flag
     saved["setting_since_removed"] = 1
-    settings = train.settings_from_checkpoint(saved, generations=9)
+    settings = training.settings.settings_from_checkpoint(saved, generations=9)
     assert (settings.num_worker, settings.retrain, settings.generations) == (3, True, 9)
-    assert settings.job_timeout == train.Settings(GAME).job_timeout
+    assert settings.job_timeout == training.settings.Settings(GAME).job_timeout
 
 
 @pytest.mark.parametrize("optimizer", ["cma", "pepg", "ses", "openes", "ga"])
@@ -349,9 +333,7 @@ def test_retrain_returns_to_the_best_evaluated_mean(optimizer):
     import numpy as np
 
     import es
-    import train
-
-    evolution = train.Evolution(es.make_optimizer(optimizer, 6, 16, seed=2))
+    evolution = training.evolution.Evolution(es.make_optimizer(optimizer, 6, 16, seed=2))
     fitness = np.arange(16, dtype=float)
     evolution.conclude(fitness, 10.0, -1, retrain=True)  # the first evaluation is the best so far
     best = evolution.best_eval_params.copy()

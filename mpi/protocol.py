@@ -1,6 +1,6 @@
 """What the master (rank 0) and the workers say to each other, and waiting without burning a core.
 
-Every rank keeps an identical replica of the optimizer (see train.Evolution), so candidates
+Every rank keeps an identical replica of the optimizer (training/evolution.py), so candidates
 never travel: a Job names a range of candidates by index (one, or several when episodes are
 short), a Result returns their rewards and step counts, and a Conclude carries the generation's
 fitness vector so each replica applies the same update.
@@ -34,6 +34,9 @@ POLL_SLEEP_GROWTH = 1.25
 # that found does not mean the inbox is empty: a wait looks again this many times before it sleeps. Each empty look
 # costs CPU (an MPI progress pass over every peer), so no more than the longest gap seen.
 LOOKS_AFTER_FOUND = 4
+import collections
+
+import mpi.rank
 
 
 class PollPace:
@@ -143,9 +146,9 @@ class Job:
     """Evaluate `count` candidates of `generation`, from candidate `index` on (or, if `evaluation`, the
     distribution mean on `count` evaluation episodes from episode `index` on).
 
-    Several candidates travel in one Job when episodes are short (train.JobDispatcher sizes them), so
+    Several candidates travel in one Job when episodes are short (the master's dispatcher sizes them), so
     the master's cost per candidate stays small; each candidate's episodes are seeded from the run
-    seed and its own index (train.candidate_seed), so how candidates are batched never changes a result.
+    seed and its own index (training/jobs.py), so how candidates are batched never changes a result.
     `state_digest` is the master's digest of the generation's candidates and mean: a worker whose
     replica disagrees asks to be resynchronised before it evaluates anything.
     """
@@ -280,10 +283,30 @@ class Channel:
     def abort(self, status=1):
         """End every rank of the job now (mpiexec kills the others): for a failure no rank can recover from.
         What this rank printed is given a moment to leave (mpiexec's proxy dies with the job)."""
-        import mpi_launch
-
         sys.stdout.flush()
         sys.stderr.flush()
         time.sleep(ABORT_DRAIN_S)
-        mpi_launch.ending_on_purpose()
+        mpi.rank.ending_on_purpose()
         self.comm.Abort(status)
+
+
+def print_ranks_per_host(comm):
+    """Collective over `comm`: rank 0 prints one line, how many ranks run on each host, in rank order
+    of the hosts (`ranks per host: h1 2, h2 2, h3 1`), and returns {rank: host}; other ranks return None.
+    The wait polls, sleeping, rather than spinning."""
+    from mpi4py import MPI
+
+    width = 256
+    name = np.zeros(width, dtype=np.uint8)
+    encoded = MPI.Get_processor_name().encode()[:width]
+    name[:len(encoded)] = np.frombuffer(encoded, dtype=np.uint8)
+    rank, size = comm.Get_rank(), comm.Get_size()
+    names = np.zeros((size, width), dtype=np.uint8) if rank == 0 else None
+    request = comm.Igather(name, names, root=0)
+    wait_for(lambda: True if request.Test() else None)
+    if rank != 0:
+        return None
+    hosts = {index: bytes(row).rstrip(b"\0").decode(errors="replace") for index, row in enumerate(names)}
+    counts = collections.Counter(hosts.values())
+    print("ranks per host: %s" % ", ".join("%s %d" % item for item in counts.items()), flush=True)
+    return hosts

@@ -11,15 +11,11 @@ mpirun was given when that mpirun runs on this host (its command line is read fr
 when it does not, the rank cannot learn them and says so in one line.
 """
 
-import atexit
-import collections
 import ctypes
 import dataclasses
-import json
 import math
 import os
 import re
-import shlex
 import shutil
 import signal
 import stat
@@ -28,182 +24,35 @@ import sys
 import threading
 import time
 
-import cli
+from mpi.rank import (LATER_STOP_SIGNAL, RANK_TAKES_STOPS_LINE, TERMINAL_VARIABLE, WATCH_VARIABLE,
+                      _is_a_terminal, launcher_world_size, rank_gone)
 
-# Variables an MPI launcher sets in each rank's environment (MPICH/Hydra, Open MPI, PMIx, Slurm).
-_WORLD_SIZE_VARIABLES = ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE")
-_RANK_VARIABLES = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK")
+
 # What a launcher sets for one rank, which a launch from inside that rank must not inherit. HYDRA_*
 # is not among them: those are the user's settings for mpiexec (Hydra gives its ranks none).
 _LAUNCHER_VARIABLE_PREFIXES = ("PMI_", "PMIX_", "OMPI_", "MPI_LOCAL", "HYDI_")
+
 # Options of an outer mpiexec that say where and how to start ranks, with the value each takes.
 _PLACEMENT_OPTIONS = ("f", "hostfile", "machinefile", "hosts", "host", "launcher", "launcher-exec", "bootstrap",
                       "bootstrap-exec", "iface", "ppn")
+
 _MPIEXEC_NAMES = ("mpiexec", "mpirun", "mpiexec.hydra")
+
 _HOSTFILE_ENTRY = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*(:[1-9][0-9]*)?")
+
 _HOSTFILE_MAX_BYTES = 1 << 20
 
-
-# What stops a run: SIGINT (Ctrl-C), SIGTERM, and SIGUSR1, which the launcher sends from the second on.
-LATER_STOP_SIGNAL = signal.SIGUSR1
-STOP_SIGNALS = cli.STOP_SIGNALS + (LATER_STOP_SIGNAL,)
 
 
 class LaunchError(RuntimeError):
     """MPI cannot be started; the message says what to install or set."""
 
 
-def _first_number_in_environment(names):
-    """The value of the first of `names` set to a whole number in the environment, else None."""
-    for name in names:
-        value = os.environ.get(name)
-        if value and value.isdigit():
-            return int(value)
-    return None
-
-
-def launcher_world_size():
-    """The number of ranks an MPI launcher started this process among, or 0 outside MPI."""
-    return _first_number_in_environment(_WORLD_SIZE_VARIABLES) or 0
-
-
-def launcher_rank():
-    """This process's rank as its MPI launcher's environment gives it, or None outside MPI."""
-    return _first_number_in_environment(_RANK_VARIABLES)
-
-
-def handle_stop_signals_while_starting():
-    """In an MPI rank, from its first moment until the generation loop takes over: workers ignore SIGINT/SIGTERM
-    for good, and rank 0 ends at once with one line, no traceback (mpiexec then ends the other ranks). Under
-    train.py's own launcher each rank then says so (RANK_TAKES_STOPS_LINE), and the launcher holds a stop
-    signal back until every rank has. Outside MPI nothing changes."""
-    rank = launcher_rank()
-    if rank is None:
-        return
-    watched = launcher_world_size() >= 2 and os.environ.get(WATCH_VARIABLE) == "1"
-    if watched:
-        watch_this_rank(rank)
-    if rank != 0:
-        leave_stop_signals_to_the_master()
-    else:
-        for signum in STOP_SIGNALS:
-            signal.signal(signum, _stop_while_starting)
-    if watched:
-        os.write(2, RANK_TAKES_STOPS_NOTE.format(rank=rank).encode())
-
-
-def _stop_while_starting(_signum, _frame):
-    """Rank 0, before its loop: end the whole job. A plain exit would leave the workers waiting
-    for it; mpiexec ends them when a rank aborts or is killed."""
-    os.write(2, b"stopped: interrupted while starting, before any generation\n")
-    ending_on_purpose()
-    mpi = sys.modules.get("mpi4py.MPI")  # imported means initialised
-    if mpi is not None:
-        mpi.COMM_WORLD.Abort(130)
-    os.kill(os.getpid(), signal.SIGKILL)
-
-
-# Set by the launcher in its ranks' environment: each rank starts a watcher (watch_this_rank), whose notes
-# only the launcher reads. Under a plain mpirun nobody would read them: no watcher is started.
-WATCH_VARIABLE = "TRAIN_WATCH_RANKS"
-# Set by the launcher in its ranks' environment to 1 when its stdout is a terminal: theirs is a pipe through mpiexec.
-TERMINAL_VARIABLE = "TRAIN_STDOUT_IS_A_TERMINAL"
-
-
-def stdout_is_a_terminal():
-    """True when what this rank prints reaches a terminal (through the launcher, which says so), not a file."""
-    return os.environ.get(TERMINAL_VARIABLE) == "1" or _is_a_terminal(sys.stdout)
-
-
-def _is_a_terminal(stream):
-    try:
-        return stream.isatty()
-    except (AttributeError, ValueError):  # None, or closed
-        return False
-
-
-# What a rank started by the launcher prints once its stop signals are in place; the launcher reads it in mpiexec's
-# output, and shows none of it.
-RANK_TAKES_STOPS_NOTE = "note: rank {rank} takes stop signals\n"
-RANK_TAKES_STOPS_LINE = re.compile(r"note: rank (?P<rank>[0-9]+) takes stop signals")
-# What a rank's watcher prints when the rank is gone without a word; the launcher reads it in mpiexec's output.
-RANK_GONE_LINE = re.compile(r"note: rank (?P<rank>[0-9]+) \(pid (?P<pid>[0-9]+)\) on host (?P<host>\S+) ended without a "
-                            r"word.*?(?: at (?P<at>[0-9]+\.[0-9]+))?$")
-
-
-def rank_gone(line):
-    """(rank, host, pid, when its watcher saw it go or None) if `line` is a watcher's note, else None."""
-    gone = RANK_GONE_LINE.search(line)
-    if gone is None:
-        return None
-    return (int(gone.group("rank")), gone.group("host"), int(gone.group("pid")),
-            None if gone.group("at") is None else float(gone.group("at")))
-
-
-# "PID:FD": the write end of the pipe to the watcher of process PID. The process keeps it in its environment,
-# not in this module: train.py may run as __main__ and be imported as train, and one watcher serves both.
-WATCHER_PIPE_VARIABLE = "TRAIN_RANK_WATCHER_PIPE"
-
-
-def watch_this_rank(rank):
-    """Start a watcher beside this rank: a tiny shell that holds the read end of a pipe and, when the rank
-    is gone without saying goodbye (killed by a signal, the OOM killer, a crash in C code), prints one
-    line naming the rank, its pid and host. Its output goes where the rank's does, through mpiexec to
-    the launcher, which shows none of them. When mpiexec cleans up after a death it kills the other ranks,
-    whose watchers then speak too, later: each note says when its watcher saw its rank go (the clock's
-    seconds), and the earliest names the rank that died, whatever order mpiexec forwards them in. Started before MPI
-    starts (a fork after MPI_Init is not safe); a normal exit says goodbye (atexit), see ending_on_purpose."""
-    if _watcher_pipe() is not None:
-        return
-    read_end, write_end = os.pipe()
-    line = "note: rank %d (pid %d) on host %s ended without a word: killed (kill -9, the OOM killer) or crashed " \
-           "inside C code" % (rank, os.getpid(), os.uname().nodename)
-    script = ("trap '' INT TERM HUP USR1 USR2 PIPE; read -r word; [ \"$word\" = bye ] || "
-              "echo %s \"at $(date +%%s.%%N 2>/dev/null)\" >&2" % shlex.quote(line))
-    try:
-        # A session of its own: mpiexec's cleanup kills the ranks' process groups, and would take the
-        # watcher of the rank that died first with it before it could speak.
-        subprocess.Popen(["/bin/sh", "-c", script], stdin=read_end, stdout=subprocess.DEVNULL, close_fds=True,
-                         start_new_session=True)
-    except OSError:
-        return  # no /bin/sh: the rank runs unwatched
-    finally:
-        os.close(read_end)
-    os.environ[WATCHER_PIPE_VARIABLE] = "%d:%d" % (os.getpid(), write_end)
-    atexit.register(ending_on_purpose)
-
-
-def _watcher_pipe():
-    """The write end of the pipe to this process's watcher, or None (none started, or the variable was inherited
-    from a parent process)."""
-    pid, _, handle = os.environ.get(WATCHER_PIPE_VARIABLE, "").partition(":")
-    return int(handle) if pid == str(os.getpid()) and handle.isdigit() else None
-
-
-def ending_on_purpose():
-    """Tell this rank's watcher that the rank ends by its own decision (a normal exit, or an abort after it
-    printed why): it then prints nothing. Call it before os._exit or MPI_Abort."""
-    handle = _watcher_pipe()
-    if handle is None:
-        return
-    del os.environ[WATCHER_PIPE_VARIABLE]
-    try:
-        os.write(handle, b"bye\n")
-        os.close(handle)
-    except OSError:
-        pass
-
-
-def leave_stop_signals_to_the_master():
-    """Workers ignore SIGINT, SIGTERM and SIGUSR1 (mpiexec forwards them to every rank): rank 0
-    alone decides when the run stops, saves, and tells them."""
-    for signum in STOP_SIGNALS:
-        signal.signal(signum, signal.SIG_IGN)
-
 
 def needs_launch():
     """True when this process must start the MPI job itself rather than take part in one."""
     return launcher_world_size() <= 1
+
 
 
 def find_mpiexec():
@@ -218,6 +67,7 @@ def find_mpiexec():
     raise LaunchError(
         "no mpiexec found beside %s or on PATH: run `pip install -r requirements.txt` "
         "(the mpich wheel provides it)" % sys.executable)
+
 
 
 def read_hostfile(path):
@@ -251,6 +101,7 @@ def read_hostfile(path):
     return hosts
 
 
+
 def placement_arguments(hostfile=None):
     """The mpiexec options that start the ranks on the hosts this launch was given.
 
@@ -269,45 +120,6 @@ def placement_arguments(hostfile=None):
     return arguments
 
 
-def start_mpi():
-    """mpi4py's MPI module, with MPI started. In a Slurm job step MPICH joins the ranks through libfabric
-    (MPIR_CVAR_CH4_NETMOD=ofi, unless the user chose a network module) instead of UCX. Slurm's pmi2 plugin
-    takes each PMI-1 request from a single read of at most 1024 bytes, while MPICH publishes each rank's UCX
-    address in `put` lines that can be longer: 511 bytes a line, hex-coded, after a header of about 60, the
-    address padded to several kilobytes with whatever the heap held there. When a line outgrows the read,
-    Slurm parses its two parts as two requests ("mpi/pmi2: value not properly terminated") and the ranks
-    abort or wait in MPI_Init for ever. libfabric's address is a 16-byte socket address: the longest request
-    is then 65 bytes (cluster/slurm_check.sh measures it). MPICH's PMI-2 client, whose requests carry their
-    length, does not start with the mpich wheel (MPIR_CVAR_PMI_VERSION=2 fails in MPIR_pmi_init)."""
-    if "SLURM_STEP_ID" in os.environ:
-        os.environ.setdefault("MPIR_CVAR_CH4_NETMOD", "ofi")
-    from mpi4py import MPI
-    return MPI
-
-
-# glibc's mallopt parameters (malloc.h) and the largest mmap threshold it accepts on 64-bit.
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-RANK_MMAP_THRESHOLD_BYTES = 32 << 20
-RANK_TRIM_THRESHOLD_BYTES = 64 << 20
-
-
-def keep_freed_memory():
-    """Have this rank's allocator reuse the memory numpy frees instead of handing it back to the system.
-
-    Every generation each rank allocates and frees arrays of the population's size (256 x 641 floats are
-    1.3 MB): its noise, its candidates and the update's temporaries. glibc serves such blocks with mmap and
-    returns them on free, or trims them off the heap's top, so each new array is mapped again and faults in
-    page by page. With blocks up to 32 MB taken from the heap and up to 64 MB of free heap kept (the values
-    glibc's own adaptive rule ends at), the same pages serve every generation: in bench/master.py at 64
-    workers rank 0's CPU a candidate fell by about a sixth and the workers' CPU by as much (README). The
-    values computed are the same to the bit. Not glibc (no mallopt): nothing changes."""
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):
-        return False
-    return bool(mallopt(_M_MMAP_THRESHOLD, RANK_MMAP_THRESHOLD_BYTES)) and \
-        bool(mallopt(_M_TRIM_THRESHOLD, RANK_TRIM_THRESHOLD_BYTES))
-
 
 def refuse_inside_a_slurm_step(num_ranks):
     """LaunchError in a Slurm job step (srun's tasks): there srun starts the ranks, and an mpiexec
@@ -323,6 +135,7 @@ def refuse_inside_a_slurm_step(num_ranks):
                       "`sbatch cluster/train.sbatch ...`" % (why, num_ranks))
 
 
+
 def _process_command_line(pid):
     try:
         with open("/proc/%d/cmdline" % pid, "rb") as stream:
@@ -331,12 +144,14 @@ def _process_command_line(pid):
         return []
 
 
+
 def _parent_pid(pid):
     try:
         with open("/proc/%d/stat" % pid) as stream:
             return int(stream.read().rsplit(")", 1)[1].split()[1])
     except (OSError, IndexError, ValueError):
         return 0
+
 
 
 def _outer_mpiexec_placement():
@@ -362,6 +177,7 @@ def _outer_mpiexec_placement():
         "this is the only rank of an mpirun on %s, and cannot see from %s which hosts it was given: start every "
         "rank with `mpirun -f HOSTS -np N+1 python train.py ...`, or run `python train.py ... --hostfile HOSTS`"
         % (launcher_host, os.uname().nodename))
+
 
 
 def _placement_options(arguments, working_directory):
@@ -390,6 +206,7 @@ def _placement_options(arguments, working_directory):
     return found
 
 
+
 def rank_environment():
     """This process's environment minus an outer launcher's variables, plus one BLAS thread."""
     env = {key: value for key, value in os.environ.items()
@@ -400,12 +217,14 @@ def rank_environment():
     return env
 
 
+
 def _terminate_with_parent():
     """In the child, before exec: if the launcher dies (even by SIGKILL), mpiexec gets SIGTERM (Linux)."""
     try:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass  # not Linux: the run survives its launcher, as under a plain mpiexec
+
 
 
 @dataclasses.dataclass
@@ -438,8 +257,8 @@ class LaunchOutcome:
         return "rank %d on host %s died%s; pid %d there" % (rank, host, how, pid)
 
 
-_HYDRA_EXIT = re.compile(r"(?:YOUR APPLICATION TERMINATED WITH THE EXIT STRING: (?P<string>.+)|=\s+EXIT CODE: (?P<code>-?[0-9]+))")
 
+_HYDRA_EXIT = re.compile(r"(?:YOUR APPLICATION TERMINATED WITH THE EXIT STRING: (?P<string>.+)|=\s+EXIT CODE: (?P<code>-?[0-9]+))")
 
 # The MPI library's own account of a job that ends, once a rank has said why in one line: MPICH's `Abort(1) on node 0
 # (rank 0 ...): application called MPI_Abort(...)`, Hydra's `[proxy:0:0@host] ...` and EXIT STRING lines, Open MPI's
@@ -448,11 +267,14 @@ _MPI_ENDING_LINE = re.compile(
     r"\s*$|\s*(?:Abort\(-?[0-9]+\) on node |\[[^\]\s]+[:@][^\]\s]+\] |(?:prterun|mpirun|mpiexec|orterun)\b.*\b(?:has "
     r"exited|noticed)|YOUR APPLICATION TERMINATED WITH|This typically refers to a problem with your application|Please "
     r"see the FAQ page)|.*\bMPI_(?:ABORT|Abort)\b")
+
 # A rule of dashes or equal signs: Hydra's BAD TERMINATION and Open MPI's MPI_ABORT notices are blocks between two.
 _RULE_LINE = re.compile(r"\s*(?:-{20,}|={20,})\s*")
+
 # What makes a block between rules the MPI's account of the job's end, whatever was said before it.
 _MPI_ENDING_MARK = re.compile(r"MPI_ABORT|MPI_Abort|BAD TERMINATION|has exited due to|EXIT CODE|EXIT STRING|"
                               r"noticed that process|(?:mpirun|prterun|mpiexec) (?:detected|noticed)")
+
 
 
 class _MpiChatter:
@@ -488,6 +310,7 @@ class _MpiChatter:
             self.outcome.mpi_ending_seen = True
             return []
         return [] if self.outcome.ending_said() else block
+
 
 
 class _OutputReader:
@@ -532,6 +355,7 @@ class _OutputReader:
         return [] if self.on_line(line.decode(errors="replace")) else self.chatter.take(line)
 
 
+
 def _set_child_subreaper():
     """Make this process the one that orphans of its descendants are handed to (Linux 3.4+): Hydra starts its
     ssh clients in sessions of their own, and one to a host that cannot be reached outlives mpiexec."""
@@ -541,6 +365,7 @@ def _set_child_subreaper():
         pass
 
 
+
 def _own_children():
     """The pids whose parent is this process."""
     children = []
@@ -548,6 +373,7 @@ def _own_children():
         if name.isdigit() and _parent_pid(int(name)) == os.getpid():
             children.append(int(name))
     return children
+
 
 
 def _end_left_over(children_before):
@@ -572,6 +398,7 @@ def _end_left_over(children_before):
         if not left:
             break
     return found
+
 
 
 class _StopForwarder:
@@ -619,6 +446,7 @@ class _StopForwarder:
                 signum = LATER_STOP_SIGNAL
             self.sent += 1
             self.child.send_signal(signum)
+
 
 
 def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
@@ -701,80 +529,3 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
         for signum, handler in previous.items():
             signal.signal(signum, handler)
     return outcome.status
-
-
-def saved_generations(checkpoint):
-    """How many generations the checkpoint at `checkpoint` holds, or None if there is none to read."""
-    import run_files
-
-    try:
-        saved = run_files.read_checkpoint(checkpoint)
-    except (OSError, run_files.CheckpointError):
-        return None
-    except Exception:  # a damaged file: the resume will say what is wrong with it
-        return None
-    rows = saved.get("rows")
-    if isinstance(rows, dict) and isinstance(rows.get("history"), int):
-        return rows["history"]
-    if isinstance(saved.get("history_rows"), list):
-        return len(saved["history_rows"])
-    return None
-
-
-def generations_in_mean_file(path):
-    """How many generations the mean in the run's NAME.json at `path` follows, or None if it cannot be read. The
-    master writes it just after the checkpoint, so a kill between the two leaves it one generation behind."""
-    try:
-        with open(path, encoding="utf-8") as stream:
-            generation = json.load(stream).get("generation")
-    except (OSError, ValueError, AttributeError):  # missing, damaged, not a document of ours
-        return None
-    return generation if isinstance(generation, int) and generation > 0 else None
-
-
-def resume_arguments(argv, resume=True):
-    """train.py's arguments `argv` without --fresh or --resume (nor the 0|1 after one), and with --resume if
-    `resume`: what continues the run `argv` started, or starts it again."""
-    words, skip_value = [], False
-    for word in argv:
-        if skip_value:
-            skip_value = False
-            if word.lower() in ("0", "1", "true", "false", "yes", "no", "on", "off"):
-                continue
-        if word in ("--fresh", "--resume"):
-            skip_value = True
-            continue
-        if word.startswith(("--fresh=", "--resume=")):
-            continue
-        words.append(word)
-    return words + (["--resume"] if resume else [])
-
-
-def continue_command(argv, script="train.py", resume=True):
-    """`python train.py ARGS --resume`, as a line to paste (see resume_arguments)."""
-    return shlex.join(["python", script] + resume_arguments(argv, resume))
-
-
-def print_ranks_per_host(comm):
-    """Collective over `comm`: rank 0 prints one line, how many ranks run on each host, in rank order
-    of the hosts (`ranks per host: h1 2, h2 2, h3 1`), and returns {rank: host}; other ranks return None.
-    The wait polls, sleeping, rather than spinning."""
-    import numpy as np
-    from mpi4py import MPI
-
-    from mpi_protocol import wait_for
-
-    width = 256
-    name = np.zeros(width, dtype=np.uint8)
-    encoded = MPI.Get_processor_name().encode()[:width]
-    name[:len(encoded)] = np.frombuffer(encoded, dtype=np.uint8)
-    rank, size = comm.Get_rank(), comm.Get_size()
-    names = np.zeros((size, width), dtype=np.uint8) if rank == 0 else None
-    request = comm.Igather(name, names, root=0)
-    wait_for(lambda: True if request.Test() else None)
-    if rank != 0:
-        return None
-    hosts = {index: bytes(row).rstrip(b"\0").decode(errors="replace") for index, row in enumerate(names)}
-    counts = collections.Counter(hosts.values())
-    print("ranks per host: %s" % ", ".join("%s %d" % item for item in counts.items()), flush=True)
-    return hosts

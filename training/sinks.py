@@ -1,10 +1,10 @@
 """Where a generation's row goes as the run goes: the progress line, a CSV, TensorBoard (and, while an evaluation
 of the mean runs, how far it is: EvaluationProgress).
 
-The master builds one named row per generation (a dict keyed by train.RunRecord.HISTORY_COLUMNS)
+The master builds one named row per generation (a dict keyed by RunRecord.HISTORY_COLUMNS, training/record.py)
 and one per evaluation of the mean (EVALUATION_COLUMNS), and hands each to every sink here.
 A sink is one class with `add_generation(row)`, `add_evaluation(row)` and `close()`; the files
-in log/ (.hist.json and the others) are written from the same rows by train.RunRecord.save.
+in log/ (.hist.json and the others) are written from the same rows by RunRecord.save.
 
     python train.py cartpole_swingup --logger csv,tensorboard
     tensorboard --logdir log/tensorboard          # then open http://localhost:6006
@@ -77,7 +77,7 @@ REDRAW_LINE = "\x1b[1A\x1b[2K"  # cursor up a line, erase it: whole lines pass t
 
 class EvaluationProgress:
     """`evaluating: 12/32 episodes, about 40s left` while an evaluation of the mean runs, as the master's gather
-    (train.JobDispatcher) counts its episodes back: on a terminal one line redrawn in place, else a line every
+    (training/dispatcher.py's JobDispatcher) counts its episodes back: on a terminal one line redrawn in place, else a line every
     EVALUATION_PROGRESS_LINE_S. The time left counts down to when the episodes would all be back at the pace of
     those back so far."""
 

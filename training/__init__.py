@@ -1,0 +1,1 @@
+"""The layers of a training run under train.py; the README's "Layout" walks through them."""

@@ -1,0 +1,347 @@
+"""Refuse a bad command or checkpoint in one line before any rank starts: limits, the checks of every value
+and of the run's files, the run's lock, and the resume point a checkpoint holds (checked once, handed on)."""
+
+import argparse
+import dataclasses
+import math
+import os
+import typing
+
+import cli
+import config
+import es
+import run_files
+from mpi import protocol
+from training import sinks
+from training.evolution import Evolution, new_evolution
+from training.settings import (INVOCATION_SETTINGS, OPTIMIZER_OPTION_SETTINGS, SETTING_DEFAULTS, Settings, UsageError,
+                               file_name, game_of, settings_from_checkpoint, value_type)
+
+
+# Upper bounds on counts and sizes: far beyond any real run, low enough that nothing is built for minutes
+# or runs out of memory before the check that would have refused it.
+COUNT_LIMITS = {"num_worker": 100_000, "num_worker_trial": 100_000, "num_episode": 100_000, "eval_episodes": 100_000,
+                "eval_steps": 10**9, "generations": 10**9, "steps": 10**15}
+
+SIGMA_INIT_RANGE = (1e-8, 1e4)
+
+INIT_GAIN_MAX = 100.0  # weights of 100 / sqrt(inputs) already saturate every tanh unit
+
+LEARNING_RATE_RANGE = (1e-9, 1e3)
+
+WEIGHT_DECAY_MAX = 1e3
+
+SHAPING_LIMIT = 1e6  # --fall_penalty
+
+PROGRESS_WEIGHT_MAX = 1e3
+
+SECONDS_LIMIT = 10**9  # about 30 years: --time_limit, --job_timeout
+
+# The shortest --job_timeout: the master looks at its clocks every SILENCE_CHECK_S, and a shorter limit would end runs
+# whose every episode merely takes a second (its message would say "returned nothing for 0 s").
+JOB_TIMEOUT_MIN_S = 1.0
+
+RANK_MEMORY_BYTES = 150 << 20  # what one rank takes, roughly (a bullet_ant worker measured 136 MiB resident here)
+
+
+
+def machine_memory_bytes():
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+
+def check_settings(settings, run_lock=None):
+    """Catch nonsense before any rank starts; returns the game. Raises UsageError.
+
+    `run_lock` is the run's lock when the caller (rank 0) holds it; the launcher, which does not,
+    only checks that no other run holds it, so a second start is refused before any rank starts.
+    """
+    game = check_values(settings)
+    try:
+        os.makedirs(settings.log_dir, exist_ok=True)
+    except OSError as error:
+        raise UsageError("cannot create --log_dir %s (%s)" % (cli.shown(settings.log_dir), error.strerror)) from None
+    if not os.access(settings.log_dir, os.W_OK):
+        raise UsageError("--log_dir %s is not writable: pick another directory" % cli.shown(settings.log_dir))
+    if run_lock is None:
+        take_run_lock(settings).release()
+    if not settings.resume:
+        check_aside_directory(settings)
+    checkpoint = run_files.run_paths(settings.log_dir, settings.run_name)["checkpoint"]
+    if settings.resume:
+        load_resume_point(checkpoint, settings)
+    elif not settings.fresh:
+        for held in (checkpoint, run_files.legacy_checkpoint_path(settings.log_dir, settings.run_name)):
+            if os.path.lexists(held):
+                raise UsageError("%s already holds this run: add --resume to continue it or --fresh to start over"
+                                 % held)
+    return game
+
+
+
+
+def check_ranks_fit(settings):
+    """Refuse a self-launch whose ranks, all on this machine, cannot fit in its memory."""
+    if settings.hostfile:
+        return  # spread over hosts: each host's share is the launcher's business
+    needed = (settings.num_worker + 1) * RANK_MEMORY_BYTES
+    if needed > machine_memory_bytes():
+        raise UsageError("-n %d starts %d ranks on this machine, about %.0f GiB at %d MiB each, but it has %.1f GiB: "
+                         "lower -n (and raise -t), or spread the ranks over hosts" % (
+                             settings.num_worker, settings.num_worker + 1, needed / 2**30, RANK_MEMORY_BYTES >> 20,
+                             machine_memory_bytes() / 2**30))
+
+
+
+def check_aside_directory(settings):
+    """A new run moves the old files into NAME.replaced/, which it makes and later deletes: refuse anything
+    else at that path (a symbolic link, even a dangling one, or a file), which is never followed nor removed."""
+    aside = run_files.aside_path(settings.log_dir, settings.run_name)
+    if os.path.lexists(aside) and not run_files.is_real_directory(aside):
+        raise UsageError("%s is %s, not the directory a new run sets the old run's files aside in: move it away "
+                         "or remove it, then start again" % (cli.shown(aside), cli.kind_of(os.lstat(aside).st_mode)))
+
+
+
+def take_run_lock(settings):
+    """The run's lock, held by this process from now on; UsageError naming the holder if another run has it."""
+    try:
+        os.makedirs(settings.log_dir, exist_ok=True)
+        return run_files.RunLock(run_files.lock_path(settings.log_dir, settings.run_name)).acquire()
+    except run_files.RunLockedError as error:
+        raise UsageError(str(error)) from None
+    except OSError as error:
+        raise UsageError("cannot lock the run in --log_dir %s (%s)" % (cli.shown(settings.log_dir),
+                                                                         error.strerror)) from None
+
+
+
+def flag_of(field):
+    """The flag that sets a Settings field, as the help spells it: --num_worker, --run_name."""
+    return (dict(field.metadata).get("flags") or ("--" + field.name,))[-1]
+
+
+
+def check_types(settings):
+    """Every setting of the type its field says, a whole number within 64 bits: a checkpoint's settings come
+    from a file, and what a refusal quotes of them stays short."""
+    for field in dataclasses.fields(Settings):
+        value, kind = getattr(settings, field.name), value_type(field)
+        if value is None and type(None) in typing.get_args(field.type):
+            continue
+        if kind is float:
+            fits = isinstance(value, (int, float)) and not isinstance(value, bool)
+        elif kind is int:
+            fits = isinstance(value, int) and not isinstance(value, bool) and -2**63 <= value < 2**63
+        elif kind is tuple:  # --logger's names (a list once the settings went through JSON)
+            fits = isinstance(value, (tuple, list)) and all(isinstance(item, str) for item in value)
+        else:
+            fits = type(value) is kind
+        if not fits:
+            expected = {int: "a whole number of at most 19 digits", float: "a number", bool: "1 or 0",
+                        str: "a text", tuple: "a list of names"}[kind]
+            raise UsageError("%s must be %s, got %s" % (flag_of(field), expected, cli.quoted(value)))
+
+
+
+def reserved_run_name_endings():
+    """{ending: a suffix starting with it}: what a run name may not end in, the first part of every suffix of a
+    run's files (run R.best would write R.best.json, run R's best file, under a lock of its own)."""
+    suffixes = list(run_files.SUFFIXES.values()) + list(sinks.CSV_SUFFIXES.values()) + [
+        run_files.LOCK_SUFFIX, run_files.ASIDE_SUFFIX, run_files.LEGACY_CHECKPOINT_SUFFIX]
+    return {"." + suffix.split(".")[1]: suffix for suffix in reversed(suffixes)}
+
+
+
+def check_run_name(settings):
+    """A run name of file-name characters that cannot be taken for another run's file."""
+    if settings.chosen_run_name is not None:
+        try:
+            file_name(settings.chosen_run_name)
+        except argparse.ArgumentTypeError as error:
+            raise UsageError("--run_name: %s" % error) from None
+    name = settings.run_name
+    endings = reserved_run_name_endings()
+    for ending, suffix in endings.items():
+        if name.endswith(ending):
+            owner = name[:-len(ending)]
+            raise UsageError("--run_name %s ends in %s, like the files of the run %s (%s): the two runs' files would "
+                             "be mixed up; give a name that ends in none of %s" % (
+                                 name, ending, owner, owner + suffix, ", ".join(sorted(endings))))
+
+
+
+def check_values(settings):
+    """The checks of check_settings that need no file: every number sane, the game known; returns the game."""
+    check_types(settings)
+    check_run_name(settings)
+    positive = ("num_worker", "num_worker_trial", "num_episode", "eval_episodes")
+    if not 0 <= settings.restarts <= 1000:
+        raise UsageError("--restarts must be from 0 to 1000, got %d" % settings.restarts)
+    for name, limit in COUNT_LIMITS.items():
+        value = getattr(settings, name)
+        if value is not None and value > limit:
+            raise UsageError("--%s %d is beyond any run this trains (at most %d)" % (name, value, limit))
+    if settings.eval_steps < 0:
+        raise UsageError("--eval_steps must be 0 (evaluate only at the stop) or more, got %d" % settings.eval_steps)
+    if settings.steps is not None and settings.steps < 1:
+        raise UsageError("--steps must be at least 1 environment step, got %d" % settings.steps)
+    for name in ("learning_rate", "learning_rate_limit"):
+        value = getattr(settings, name)
+        if value is not None and not LEARNING_RATE_RANGE[0] <= value <= LEARNING_RATE_RANGE[1]:
+            raise UsageError("--%s must be from %g to %g, got %s" % (name, *LEARNING_RATE_RANGE, value))
+    for name, option in OPTIMIZER_OPTION_SETTINGS.items():
+        if getattr(settings, name) != SETTING_DEFAULTS[name] and option not in es.OPTIMIZERS[settings.optimizer].accepts:
+            takers = [spec.name for spec in es.OPTIMIZERS.values() if option in spec.accepts]
+            raise UsageError("--%s does not apply to -o %s; it applies to %s" % (
+                name, settings.optimizer, ", ".join("-o " + taker for taker in takers)))
+    for name in positive:
+        if getattr(settings, name) < 1:
+            raise UsageError("--%s must be at least 1, got %d" % (name, getattr(settings, name)))
+    if settings.popsize < 2:
+        raise UsageError("the population n x t must be at least 2: raise -n or -t")
+    if not SIGMA_INIT_RANGE[0] <= settings.sigma_init <= SIGMA_INIT_RANGE[1]:
+        raise UsageError("--sigma_init must be from %g to %g, got %s" % (*SIGMA_INIT_RANGE, settings.sigma_init))
+    if not 0 <= settings.init_gain <= INIT_GAIN_MAX:
+        raise UsageError("--init_gain must be from 0 to %g, got %s" % (INIT_GAIN_MAX, settings.init_gain))
+    if not 0 < settings.top_directions <= 1:
+        raise UsageError("--top_directions must be a share in (0, 1], got %s" % settings.top_directions)
+    if settings.sigma_alpha is not None and not 0 <= settings.sigma_alpha <= 1:
+        raise UsageError("--sigma_alpha must be from 0 to 1, got %s" % settings.sigma_alpha)
+    for name in ("sigma_decay", "learning_rate_decay"):  # per-generation factors
+        factor = getattr(settings, name)
+        if factor is not None and not 0 < factor <= 1:
+            raise UsageError("--%s must be in (0, 1], got %s" % (name, factor))
+    if settings.learning_rate_decay not in (None, 1.0) and settings.learning_rate_limit is None:
+        raise UsageError("--learning_rate_decay needs --learning_rate_limit, the rate where the decay stops "
+                         "(else it would stop at once, at the optimizer's preset or at --learning_rate)")
+    if settings.weight_decay is not None and not (0 <= settings.weight_decay <= WEIGHT_DECAY_MAX):
+        raise UsageError("--weight_decay must be from 0 to %g, got %s" % (WEIGHT_DECAY_MAX, settings.weight_decay))
+    if settings.generations is not None and settings.generations < 1:
+        raise UsageError("--generations must be at least 1, got %d" % settings.generations)
+    if settings.time_limit is not None and not 0.001 <= settings.time_limit <= SECONDS_LIMIT:
+        raise UsageError("--time_limit must be from 0.001 to %d seconds, got %s" % (SECONDS_LIMIT, settings.time_limit))
+    if not (settings.silence_timeout == 0 or 3 * protocol.HEARTBEAT_S <= settings.silence_timeout <= SECONDS_LIMIT):
+        raise UsageError("--silence_timeout must be 0 (wait forever) or from %g to %d seconds, got %s"
+                         % (3 * protocol.HEARTBEAT_S, SECONDS_LIMIT, settings.silence_timeout))
+    if not (settings.job_timeout == 0 or JOB_TIMEOUT_MIN_S <= settings.job_timeout <= SECONDS_LIMIT):
+        raise UsageError("--job_timeout must be 0 (no limit) or from %g to %d seconds, got %s"
+                         % (JOB_TIMEOUT_MIN_S, SECONDS_LIMIT, settings.job_timeout))
+    if settings.target is not None and not math.isfinite(settings.target):
+        raise UsageError("--target must be a finite score")
+    if not 0 <= settings.seed_start < 2**63:
+        raise UsageError("--seed_start must be from 0 to 2**63 - 1, got %d" % settings.seed_start)
+    if settings.resume and settings.fresh:
+        raise UsageError("--resume and --fresh contradict each other: pick one")
+    try:
+        game = game_of(settings)
+    except config.UnknownGameError as error:
+        raise UsageError(str(error)) from None
+    if settings.remove_alive_bonus > 0 and game.alive_bonus == 0:
+        raise UsageError("%s pays no alive bonus (config.py knows one for pybullet's walkers only): drop "
+                         "--remove_alive_bonus" % settings.game)
+    for name in ("train_max_steps", "train_max_steps_final"):
+        cap = getattr(settings, name)
+        if cap is not None and not 1 <= cap <= COUNT_LIMITS["steps"]:
+            raise UsageError("--%s must be at least 1 step, got %d" % (name, cap))
+    if settings.train_max_steps_final is not None and settings.train_max_steps is None:
+        raise UsageError("--train_max_steps_final moves the cap of --train_max_steps: give --train_max_steps too")
+    if not (math.isfinite(settings.fall_penalty) and abs(settings.fall_penalty) <= SHAPING_LIMIT):
+        raise UsageError("--fall_penalty must be a finite number from -%g to %g, got %s"
+                         % (SHAPING_LIMIT, SHAPING_LIMIT, settings.fall_penalty))
+    for name in ("progress_weight", "progress_weight_final"):
+        weight = getattr(settings, name)
+        if weight is not None and not (math.isfinite(weight) and 0 <= weight <= PROGRESS_WEIGHT_MAX):
+            raise UsageError("--%s must be from 0 to %g, got %s" % (name, PROGRESS_WEIGHT_MAX, weight))
+    if not 0 <= settings.progress_anneal_start <= settings.progress_anneal_end <= COUNT_LIMITS["generations"]:
+        raise UsageError("--progress_anneal_start and --progress_anneal_end must be generations with 0 <= start <= end, "
+                         "got %d and %d" % (settings.progress_anneal_start, settings.progress_anneal_end))
+    if (settings.progress_weight != 1.0 or settings.progress_weight_final not in (None, 1.0)) and game.alive_bonus == 0:
+        raise UsageError("%s is not one of pybullet's walkers, whose reward has a progress term: drop "
+                         "--progress_weight" % settings.game)
+    # ask() builds the population (popsize x parameters doubles) a few times over: refuse what cannot fit.
+    population_bytes = 4 * 8 * settings.popsize * game.param_count
+    if population_bytes > machine_memory_bytes() // 2:
+        raise UsageError("a population of %d candidates of %d parameters needs about %.1f GiB, more than half of "
+                         "this machine's %.1f GiB: lower -n or -t" % (
+                             settings.popsize, game.param_count, population_bytes / 2**30, machine_memory_bytes() / 2**30))
+    try:
+        new_evolution(settings, game)
+    except ValueError as error:  # settings the optimizer itself refuses, e.g. no elite in a tiny population
+        raise UsageError("-o %s: %s: change -n, -t or the optimizer's settings" % (settings.optimizer, error)) from None
+    return game
+
+
+
+def journal_rows(checkpoint, journal, counts):
+    """{"history_rows": [...], "evaluation_rows": [...]}: the first of the rows in `journal`, as many as `counts`
+    says `checkpoint`'s run has; UsageError if the journal holds fewer."""
+    if not (isinstance(counts, dict) and all(isinstance(counts.get(kind), int) for kind in ("history", "evaluations"))):
+        raise UsageError("%s has no valid row counts: it is damaged or not ours; start over with --fresh" % checkpoint)
+    try:
+        documents = run_files.read_json_lines(journal, "it holds the run's rows: put back the journal train.py "
+                                                       "wrote, or start over with --fresh")
+    except cli.InputFileError as error:
+        raise UsageError(str(error)) from None
+    history = [document["generation"] for document in documents if isinstance(document.get("generation"), dict)]
+    evaluations = [document["evaluation"] for document in documents if isinstance(document.get("evaluation"), dict)]
+    if len(history) < counts["history"] or len(evaluations) < counts["evaluations"]:
+        raise UsageError("%s holds %d generation and %d evaluation rows but the checkpoint has %d and %d: it is "
+                         "damaged; start over with --fresh" % (journal, len(history), len(evaluations),
+                                                              counts["history"], counts["evaluations"]))
+    return {"history_rows": history[:counts["history"]], "evaluation_rows": evaluations[:counts["evaluations"]]}
+
+
+
+def load_resume_point(checkpoint, command_settings):
+    """(settings, game, evolution, saved) of the checkpoint that `command_settings` resumes, every part checked
+    first: a missing, damaged, foreign or inconsistent checkpoint is a one-line UsageError before any rank starts."""
+    legacy = run_files.legacy_checkpoint_path(command_settings.log_dir, command_settings.run_name)
+    if not os.path.exists(checkpoint) and os.path.lexists(legacy):
+        raise UsageError(run_files.legacy_refusal(legacy))
+    if not os.path.exists(checkpoint):
+        aside = run_files.aside_path(command_settings.log_dir, command_settings.run_name)
+        if os.path.exists(os.path.join(aside, os.path.basename(checkpoint))):
+            raise UsageError("no checkpoint %s to resume, but a --fresh start stopped before its first generation "
+                             "left the old run's files in %s: move them back to resume it" % (checkpoint, aside))
+        raise UsageError("no checkpoint %s to resume: run without --resume to start it" % checkpoint)
+    try:
+        saved = run_files.read_checkpoint(checkpoint)
+        if "history_rows" not in saved:  # rows live in the journal; the checkpoint says how many are the run's
+            journal = run_files.run_paths(command_settings.log_dir, command_settings.run_name)["journal"]
+            saved.update(journal_rows(checkpoint, journal, saved.get("rows")))
+        for key, kinds in (("settings", dict), ("evolution", dict), ("history_rows", list),
+                           ("evaluation_rows", list), ("elapsed_s", (int, float))):
+            if not isinstance(saved.get(key), kinds):
+                raise UsageError("%s has no valid %r: it is damaged or not ours; start over with --fresh"
+                                 % (checkpoint, key))
+    except run_files.CheckpointError as error:
+        raise UsageError(str(error)) from None
+    invocation = {name: getattr(command_settings, name) for name in INVOCATION_SETTINGS}
+    try:
+        settings = settings_from_checkpoint(saved["settings"], resume=True, **invocation)
+    except TypeError as error:  # a setting without a default (the game) is missing, or one is of another kind
+        raise UsageError("%s does not hold valid settings (%s): start over with --fresh" % (
+            checkpoint, cli.shortened(str(error)))) from None
+    if settings.game != command_settings.game:  # checked before the game is looked up: a game id can name a module
+        raise UsageError("%s holds a run of %s, not of %s: resume it with that game, or start over with --fresh" % (
+            checkpoint, cli.quoted(settings.game),
+            command_settings.game))
+    try:
+        game = check_values(settings)
+    except UsageError as error:
+        raise UsageError("%s holds settings this train.py refuses (%s): start over with --fresh" % (checkpoint, error)) from None
+    problems = []
+    if settings.run_name != command_settings.run_name:
+        problems.append("it holds the run %s, not %s" % (settings.run_name, command_settings.run_name))
+    try:
+        evolution = Evolution.from_state(settings, game, saved["evolution"])
+    except ValueError as error:  # plain_state.StateMismatch among them
+        problems.append(str(error))
+    else:
+        if evolution.generation != len(saved["history_rows"]):
+            problems.append("it has %d generations but %d history rows" % (
+                evolution.generation, len(saved["history_rows"])))
+    if problems:
+        raise UsageError("%s cannot be resumed: %s; start over with --fresh" % (checkpoint, "; ".join(problems)))
+    return settings, game, evolution, saved

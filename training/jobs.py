@@ -1,0 +1,51 @@
+"""What a job is: the jobs a generation is split into, the seed of a job's candidate, and how a failure names it."""
+
+from mpi import protocol
+import config
+from training.evolution import EVAL_STREAM, TRAIN_STREAM, episode_job_seed
+
+
+BATCH_LIMIT_VARIABLE = "TRAIN_TEST_BATCH_LIMIT"  # tests: at most this many candidates a message
+
+
+
+def plan_jobs(settings, evolution):
+    """The jobs of the next generation: every candidate, then the mean's evaluation when due
+    (the dispatcher cuts them into as many messages as it needs)."""
+    generation = evolution.generation
+    digest = evolution.state_digest()
+    jobs = [protocol.Job(generation, 0, settings.popsize, settings.num_episode, False, evolution.episode_cap,
+                             digest)]
+    if settings.eval_steps and generation % settings.eval_steps == settings.eval_steps - 1:
+        jobs.append(evaluation_job(settings, generation, digest))
+    return jobs
+
+
+
+def evaluation_job(settings, generation, digest):
+    """--eval_episodes fresh episodes of the distribution mean, seeded by the generation it is evaluated at."""
+    return protocol.Job(generation, 0, settings.eval_episodes, 1, True, -1, digest)
+
+
+
+def candidate_seed(settings, job, index):
+    """The seed of candidate (or evaluation episode) `index` of `job`: from the run seed, the stream, the
+    generation and the index only, so the batch it travels in and the worker that plays it never matter."""
+    if job.evaluation:
+        return episode_job_seed(settings.seed_start, EVAL_STREAM, job.generation, index)
+    return episode_job_seed(settings.seed_start, TRAIN_STREAM, job.generation, 0 if settings.common_seeds else index)
+
+
+
+def describe_job(settings, job):
+    """`bullet_ant, generation 4, candidate 7, episode seed 123` (`candidates 4-7, episode seeds ...` for a
+    batch): what a failure message names."""
+    with config.silenced_stdout(descriptors=(2,)):  # pybullet's banner, should model load it first here
+        import model
+    seeds = [model.episode_seed(candidate_seed(settings, job, index), episode)
+             for index in range(job.index, job.index + job.count) for episode in range(job.num_episode)]
+    kind = "evaluation episode" if job.evaluation else "candidate"
+    which = ("%s %d" % (kind, job.index) if job.count == 1 else
+             "%ss %d-%d" % (kind, job.index, job.index + job.count - 1))
+    return "%s, generation %d, %s, episode seed%s %s" % (settings.game, job.generation, which,
+                                                          "s" if len(seeds) > 1 else "", ", ".join(map(str, seeds)))
