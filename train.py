@@ -41,7 +41,7 @@ from training import launcher
 from training.checks import check_ranks_fit, check_settings, take_run_lock
 from training.dispatcher import RunEndingError, stop_workers
 from training.master import run_master
-from training.settings import UsageError, parse_settings, settings_given
+from training.settings import UsageError, parse_command
 from training.worker import report_failure, run_worker
 
 
@@ -54,7 +54,7 @@ def main(argv=None):
     script = sys.argv[0] if sys.argv and os.path.basename(sys.argv[0]) == "train.py" else "train.py"
     command, restarted = argv, 0
     try:
-        settings = parse_settings(argv)
+        settings, _ = parse_command(argv)
         check_settings(settings)
         check_ranks_fit(settings)
         paths = run_files.run_paths(settings.log_dir, settings.run_name)
@@ -91,7 +91,6 @@ def main(argv=None):
         return 130
 
 
-
 def run_rank(argv):
     mpi.rank.keep_freed_memory()
     MPI = mpi.rank.start_mpi()
@@ -102,9 +101,9 @@ def run_rank(argv):
         if channel.rank != protocol.MASTER_RANK:
             return run_worker(channel)
         try:
-            settings = parse_settings(argv)
+            settings, names_given = parse_command(argv)
             # The lock first: between it and the end of this process no other run touches these files.
-            game = check_settings(settings, run_lock=take_run_lock(settings))
+            start = check_settings(settings, names_given, run_lock=take_run_lock(settings))
         except SystemExit as exit_request:  # argparse already printed why (or --help)
             stop_workers(channel, "usage error")
             return int(exit_request.code or 0)
@@ -116,7 +115,7 @@ def run_rank(argv):
             print("error: training needs at least 2 MPI ranks (a master and a worker): use -np 2 or more",
                   file=sys.stderr, flush=True)
             return 2
-        return run_master(channel, settings, game, settings_given(argv), hosts)
+        return run_master(channel, start, hosts)
     except BaseException as error:
         # An uncaught exception on one rank would leave the others waiting forever: end the job.
         if channel.rank != protocol.MASTER_RANK:
@@ -129,7 +128,6 @@ def run_rank(argv):
         sys.stderr.flush()
         channel.abort(1)
         return 1
-
 
 
 if __name__ == "__main__":

@@ -31,28 +31,22 @@ from mpi.rank import (LATER_STOP_SIGNAL, RANK_TAKES_STOPS_LINE, TERMINAL_VARIABL
 # What a launcher sets for one rank, which a launch from inside that rank must not inherit. HYDRA_*
 # is not among them: those are the user's settings for mpiexec (Hydra gives its ranks none).
 _LAUNCHER_VARIABLE_PREFIXES = ("PMI_", "PMIX_", "OMPI_", "MPI_LOCAL", "HYDI_")
-
 # Options of an outer mpiexec that say where and how to start ranks, with the value each takes.
 _PLACEMENT_OPTIONS = ("f", "hostfile", "machinefile", "hosts", "host", "launcher", "launcher-exec", "bootstrap",
                       "bootstrap-exec", "iface", "ppn")
 
 _MPIEXEC_NAMES = ("mpiexec", "mpirun", "mpiexec.hydra")
-
 _HOSTFILE_ENTRY = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*(:[1-9][0-9]*)?")
-
 _HOSTFILE_MAX_BYTES = 1 << 20
-
 
 
 class LaunchError(RuntimeError):
     """MPI cannot be started; the message says what to install or set."""
 
 
-
 def needs_launch():
     """True when this process must start the MPI job itself rather than take part in one."""
     return launcher_world_size() <= 1
-
 
 
 def find_mpiexec():
@@ -67,7 +61,6 @@ def find_mpiexec():
     raise LaunchError(
         "no mpiexec found beside %s or on PATH: run `pip install -r requirements.txt` "
         "(the mpich wheel provides it)" % sys.executable)
-
 
 
 def read_hostfile(path):
@@ -101,7 +94,6 @@ def read_hostfile(path):
     return hosts
 
 
-
 def placement_arguments(hostfile=None):
     """The mpiexec options that start the ranks on the hosts this launch was given.
 
@@ -120,7 +112,6 @@ def placement_arguments(hostfile=None):
     return arguments
 
 
-
 def refuse_inside_a_slurm_step(num_ranks):
     """LaunchError in a Slurm job step (srun's tasks): there srun starts the ranks, and an mpiexec
     started from inside the step would wait for ever for CPUs the step itself holds."""
@@ -135,7 +126,6 @@ def refuse_inside_a_slurm_step(num_ranks):
                       "`sbatch cluster/train.sbatch ...`" % (why, num_ranks))
 
 
-
 def _process_command_line(pid):
     try:
         with open("/proc/%d/cmdline" % pid, "rb") as stream:
@@ -144,14 +134,12 @@ def _process_command_line(pid):
         return []
 
 
-
 def _parent_pid(pid):
     try:
         with open("/proc/%d/stat" % pid) as stream:
             return int(stream.read().rsplit(")", 1)[1].split()[1])
     except (OSError, IndexError, ValueError):
         return 0
-
 
 
 def _outer_mpiexec_placement():
@@ -177,7 +165,6 @@ def _outer_mpiexec_placement():
         "this is the only rank of an mpirun on %s, and cannot see from %s which hosts it was given: start every "
         "rank with `mpirun -f HOSTS -np N+1 python train.py ...`, or run `python train.py ... --hostfile HOSTS`"
         % (launcher_host, os.uname().nodename))
-
 
 
 def _placement_options(arguments, working_directory):
@@ -206,7 +193,6 @@ def _placement_options(arguments, working_directory):
     return found
 
 
-
 def rank_environment():
     """This process's environment minus an outer launcher's variables, plus one BLAS thread."""
     env = {key: value for key, value in os.environ.items()
@@ -217,14 +203,12 @@ def rank_environment():
     return env
 
 
-
 def _terminate_with_parent():
     """In the child, before exec: if the launcher dies (even by SIGKILL), mpiexec gets SIGTERM (Linux)."""
     try:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass  # not Linux: the run survives its launcher, as under a plain mpiexec
-
 
 
 @dataclasses.dataclass
@@ -257,9 +241,7 @@ class LaunchOutcome:
         return "rank %d on host %s died%s; pid %d there" % (rank, host, how, pid)
 
 
-
 _HYDRA_EXIT = re.compile(r"(?:YOUR APPLICATION TERMINATED WITH THE EXIT STRING: (?P<string>.+)|=\s+EXIT CODE: (?P<code>-?[0-9]+))")
-
 # The MPI library's own account of a job that ends, once a rank has said why in one line: MPICH's `Abort(1) on node 0
 # (rank 0 ...): application called MPI_Abort(...)`, Hydra's `[proxy:0:0@host] ...` and EXIT STRING lines, Open MPI's
 # `[host:pid] ...` and `prterun has exited due to ...` lines; and blank lines, which only frame them then.
@@ -270,11 +252,9 @@ _MPI_ENDING_LINE = re.compile(
 
 # A rule of dashes or equal signs: Hydra's BAD TERMINATION and Open MPI's MPI_ABORT notices are blocks between two.
 _RULE_LINE = re.compile(r"\s*(?:-{20,}|={20,})\s*")
-
 # What makes a block between rules the MPI's account of the job's end, whatever was said before it.
 _MPI_ENDING_MARK = re.compile(r"MPI_ABORT|MPI_Abort|BAD TERMINATION|has exited due to|EXIT CODE|EXIT STRING|"
                               r"noticed that process|(?:mpirun|prterun|mpiexec) (?:detected|noticed)")
-
 
 
 class _MpiChatter:
@@ -310,7 +290,6 @@ class _MpiChatter:
             self.outcome.mpi_ending_seen = True
             return []
         return [] if self.outcome.ending_said() else block
-
 
 
 class _OutputReader:
@@ -355,7 +334,6 @@ class _OutputReader:
         return [] if self.on_line(line.decode(errors="replace")) else self.chatter.take(line)
 
 
-
 def _set_child_subreaper():
     """Make this process the one that orphans of its descendants are handed to (Linux 3.4+): Hydra starts its
     ssh clients in sessions of their own, and one to a host that cannot be reached outlives mpiexec."""
@@ -365,7 +343,6 @@ def _set_child_subreaper():
         pass
 
 
-
 def _own_children():
     """The pids whose parent is this process."""
     children = []
@@ -373,7 +350,6 @@ def _own_children():
         if name.isdigit() and _parent_pid(int(name)) == os.getpid():
             children.append(int(name))
     return children
-
 
 
 def _end_left_over(children_before):
@@ -398,7 +374,6 @@ def _end_left_over(children_before):
         if not left:
             break
     return found
-
 
 
 class _StopForwarder:
@@ -446,7 +421,6 @@ class _StopForwarder:
                 signum = LATER_STOP_SIGNAL
             self.sent += 1
             self.child.send_signal(signum)
-
 
 
 def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):

@@ -13,17 +13,12 @@ import sys
 import cli
 
 
-
 # Variables an MPI launcher sets in each rank's environment (MPICH/Hydra, Open MPI, PMIx, Slurm).
 _WORLD_SIZE_VARIABLES = ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE")
-
 _RANK_VARIABLES = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK")
-
 # What stops a run: SIGINT (Ctrl-C), SIGTERM, and SIGUSR1, which the launcher sends from the second on.
 LATER_STOP_SIGNAL = signal.SIGUSR1
-
 STOP_SIGNALS = cli.STOP_SIGNALS + (LATER_STOP_SIGNAL,)
-
 
 
 def _first_number_in_environment(names):
@@ -35,17 +30,14 @@ def _first_number_in_environment(names):
     return None
 
 
-
 def launcher_world_size():
     """The number of ranks an MPI launcher started this process among, or 0 outside MPI."""
     return _first_number_in_environment(_WORLD_SIZE_VARIABLES) or 0
 
 
-
 def launcher_rank():
     """This process's rank as its MPI launcher's environment gives it, or None outside MPI."""
     return _first_number_in_environment(_RANK_VARIABLES)
-
 
 
 def handle_stop_signals_while_starting():
@@ -68,7 +60,6 @@ def handle_stop_signals_while_starting():
         os.write(2, RANK_TAKES_STOPS_NOTE.format(rank=rank).encode())
 
 
-
 def _stop_while_starting(_signum, _frame):
     """Rank 0, before its loop: end the whole job. A plain exit would leave the workers waiting
     for it; mpiexec ends them when a rank aborts or is killed."""
@@ -80,20 +71,16 @@ def _stop_while_starting(_signum, _frame):
     os.kill(os.getpid(), signal.SIGKILL)
 
 
-
 # Set by the launcher in its ranks' environment: each rank starts a watcher (watch_this_rank), whose notes
 # only the launcher reads. Under a plain mpirun nobody would read them: no watcher is started.
 WATCH_VARIABLE = "TRAIN_WATCH_RANKS"
-
 # Set by the launcher in its ranks' environment to 1 when its stdout is a terminal: theirs is a pipe through mpiexec.
 TERMINAL_VARIABLE = "TRAIN_STDOUT_IS_A_TERMINAL"
-
 
 
 def stdout_is_a_terminal():
     """True when what this rank prints reaches a terminal (through the launcher, which says so), not a file."""
     return os.environ.get(TERMINAL_VARIABLE) == "1" or _is_a_terminal(sys.stdout)
-
 
 
 def _is_a_terminal(stream):
@@ -103,17 +90,13 @@ def _is_a_terminal(stream):
         return False
 
 
-
 # What a rank started by the launcher prints once its stop signals are in place; the launcher reads it in mpiexec's
 # output, and shows none of it.
 RANK_TAKES_STOPS_NOTE = "note: rank {rank} takes stop signals\n"
-
 RANK_TAKES_STOPS_LINE = re.compile(r"note: rank (?P<rank>[0-9]+) takes stop signals")
-
 # What a rank's watcher prints when the rank is gone without a word; the launcher reads it in mpiexec's output.
 RANK_GONE_LINE = re.compile(r"note: rank (?P<rank>[0-9]+) \(pid (?P<pid>[0-9]+)\) on host (?P<host>\S+) ended without a "
                             r"word.*?(?: at (?P<at>[0-9]+\.[0-9]+))?$")
-
 
 
 def rank_gone(line):
@@ -125,11 +108,9 @@ def rank_gone(line):
             None if gone.group("at") is None else float(gone.group("at")))
 
 
-
 # "PID:FD": the write end of the pipe to the watcher of process PID. The process keeps it in its environment,
 # not in this module: train.py may run as __main__ and be imported as train, and one watcher serves both.
 WATCHER_PIPE_VARIABLE = "TRAIN_RANK_WATCHER_PIPE"
-
 
 
 def watch_this_rank(rank):
@@ -160,13 +141,11 @@ def watch_this_rank(rank):
     atexit.register(ending_on_purpose)
 
 
-
 def _watcher_pipe():
     """The write end of the pipe to this process's watcher, or None (none started, or the variable was inherited
     from a parent process)."""
     pid, _, handle = os.environ.get(WATCHER_PIPE_VARIABLE, "").partition(":")
     return int(handle) if pid == str(os.getpid()) and handle.isdigit() else None
-
 
 
 def ending_on_purpose():
@@ -183,13 +162,11 @@ def ending_on_purpose():
         pass
 
 
-
 def leave_stop_signals_to_the_master():
     """Workers ignore SIGINT, SIGTERM and SIGUSR1 (mpiexec forwards them to every rank): rank 0
     alone decides when the run stops, saves, and tells them."""
     for signum in STOP_SIGNALS:
         signal.signal(signum, signal.SIG_IGN)
-
 
 
 def start_mpi():
@@ -208,14 +185,11 @@ def start_mpi():
     return MPI
 
 
-
 # glibc's mallopt parameters (malloc.h) and the largest mmap threshold it accepts on 64-bit.
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
 RANK_MMAP_THRESHOLD_BYTES = 32 << 20
-
 RANK_TRIM_THRESHOLD_BYTES = 64 << 20
-
 
 
 def keep_freed_memory():

@@ -25,7 +25,6 @@ import stat
 import sys
 import time
 import traceback
-import mpi.launch
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(TESTS)
@@ -68,6 +67,7 @@ def _entry_point(command):
         plot_progress.plot_run(warm_up).savefig(io.BytesIO(), format="png", dpi=20)
         return lambda argv: cli.run_command(plot_progress.main, argv)
     if command == "train":
+        import mpi.launch
         import train
 
         def refuse_to_launch(*_args, **_kwargs):

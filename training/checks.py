@@ -6,6 +6,7 @@ import dataclasses
 import math
 import os
 import typing
+from typing import Optional
 
 import cli
 import config
@@ -14,7 +15,7 @@ import run_files
 from mpi import protocol
 from training import sinks
 from training.evolution import Evolution, new_evolution
-from training.settings import (INVOCATION_SETTINGS, OPTIMIZER_OPTION_SETTINGS, SETTING_DEFAULTS, Settings, UsageError,
+from training.settings import (INVOCATION_SETTINGS, ignored_on_resume, OPTIMIZER_OPTION_SETTINGS, SETTING_DEFAULTS, Settings, UsageError,
                                file_name, game_of, settings_from_checkpoint, value_type)
 
 
@@ -24,34 +25,34 @@ COUNT_LIMITS = {"num_worker": 100_000, "num_worker_trial": 100_000, "num_episode
                 "eval_steps": 10**9, "generations": 10**9, "steps": 10**15}
 
 SIGMA_INIT_RANGE = (1e-8, 1e4)
-
 INIT_GAIN_MAX = 100.0  # weights of 100 / sqrt(inputs) already saturate every tanh unit
-
 LEARNING_RATE_RANGE = (1e-9, 1e3)
-
 WEIGHT_DECAY_MAX = 1e3
-
 SHAPING_LIMIT = 1e6  # --fall_penalty
-
 PROGRESS_WEIGHT_MAX = 1e3
-
 SECONDS_LIMIT = 10**9  # about 30 years: --time_limit, --job_timeout
-
 # The shortest --job_timeout: the master looks at its clocks every SILENCE_CHECK_S, and a shorter limit would end runs
 # whose every episode merely takes a second (its message would say "returned nothing for 0 s").
 JOB_TIMEOUT_MIN_S = 1.0
-
 RANK_MEMORY_BYTES = 150 << 20  # what one rank takes, roughly (a bullet_ant worker measured 136 MiB resident here)
-
 
 
 def machine_memory_bytes():
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
+@dataclasses.dataclass(frozen=True)
+class StartPoint:
+    """What a run starts from, built by the checks that passed it: the master takes it as it is."""
+    settings: Settings  # a resume's are its checkpoint's, with the command's INVOCATION_SETTINGS
+    game: config.Game
+    evolution: Evolution
+    saved: Optional[dict] = None  # a resume's checkpoint, its rows read from the journal
+    notes: tuple = ()  # a resume's notes on settings its command line gave and its checkpoint overrides
 
-def check_settings(settings, run_lock=None):
-    """Catch nonsense before any rank starts; returns the game. Raises UsageError.
+
+def check_settings(settings, names_given=frozenset(), run_lock=None):
+    """Catch nonsense before any rank starts, and return the StartPoint it checked. Raises UsageError.
 
     `run_lock` is the run's lock when the caller (rank 0) holds it; the launcher, which does not,
     only checks that no other run holds it, so a second start is refused before any rank starts.
@@ -69,15 +70,15 @@ def check_settings(settings, run_lock=None):
         check_aside_directory(settings)
     checkpoint = run_files.run_paths(settings.log_dir, settings.run_name)["checkpoint"]
     if settings.resume:
-        load_resume_point(checkpoint, settings)
-    elif not settings.fresh:
+        saved_settings, game, evolution, saved = load_resume_point(checkpoint, settings)
+        return StartPoint(saved_settings, game, evolution, saved,
+                          tuple(ignored_on_resume(settings, saved_settings, set(names_given))))
+    if not settings.fresh:
         for held in (checkpoint, run_files.legacy_checkpoint_path(settings.log_dir, settings.run_name)):
             if os.path.lexists(held):
                 raise UsageError("%s already holds this run: add --resume to continue it or --fresh to start over"
                                  % held)
-    return game
-
-
+    return StartPoint(settings, game, first_evolution(settings, game))
 
 
 def check_ranks_fit(settings):
@@ -92,7 +93,6 @@ def check_ranks_fit(settings):
                              machine_memory_bytes() / 2**30))
 
 
-
 def check_aside_directory(settings):
     """A new run moves the old files into NAME.replaced/, which it makes and later deletes: refuse anything
     else at that path (a symbolic link, even a dangling one, or a file), which is never followed nor removed."""
@@ -100,7 +100,6 @@ def check_aside_directory(settings):
     if os.path.lexists(aside) and not run_files.is_real_directory(aside):
         raise UsageError("%s is %s, not the directory a new run sets the old run's files aside in: move it away "
                          "or remove it, then start again" % (cli.shown(aside), cli.kind_of(os.lstat(aside).st_mode)))
-
 
 
 def take_run_lock(settings):
@@ -115,11 +114,9 @@ def take_run_lock(settings):
                                                                          error.strerror)) from None
 
 
-
 def flag_of(field):
     """The flag that sets a Settings field, as the help spells it: --num_worker, --run_name."""
     return (dict(field.metadata).get("flags") or ("--" + field.name,))[-1]
-
 
 
 def check_types(settings):
@@ -143,14 +140,12 @@ def check_types(settings):
             raise UsageError("%s must be %s, got %s" % (flag_of(field), expected, cli.quoted(value)))
 
 
-
 def reserved_run_name_endings():
     """{ending: a suffix starting with it}: what a run name may not end in, the first part of every suffix of a
     run's files (run R.best would write R.best.json, run R's best file, under a lock of its own)."""
     suffixes = list(run_files.SUFFIXES.values()) + list(sinks.CSV_SUFFIXES.values()) + [
         run_files.LOCK_SUFFIX, run_files.ASIDE_SUFFIX, run_files.LEGACY_CHECKPOINT_SUFFIX]
     return {"." + suffix.split(".")[1]: suffix for suffix in reversed(suffixes)}
-
 
 
 def check_run_name(settings):
@@ -170,107 +165,119 @@ def check_run_name(settings):
                                  name, ending, owner, owner + suffix, ", ".join(sorted(endings))))
 
 
+@dataclasses.dataclass(frozen=True)
+class Allowed:
+    """The values a number setting may take, and how a refusal says so (`--NAME must be PHRASE, got VALUE`).
+    A bound of None is no bound; a setting left at None (not given) is not checked."""
+    low: Optional[float]
+    high: Optional[float]
+    phrase: str
+    low_open: bool = False  # the low bound itself is refused
+    zero_too: bool = False  # 0 is allowed as well (it means "off")
+
+    def admits(self, value):
+        if self.zero_too and value == 0:
+            return True
+        above = self.low is None or (value > self.low if self.low_open else value >= self.low)
+        return math.isfinite(value) and above and (self.high is None or value <= self.high)
+
+
+ALLOWED = {
+    "restarts": Allowed(0, 1000, "from 0 to 1000"),
+    **{name: Allowed(1, None, "at least 1") for name in ("num_worker", "num_worker_trial", "num_episode",
+                                                          "eval_episodes", "generations")},
+    "eval_steps": Allowed(0, None, "0 (evaluate only at the stop) or more"),
+    "steps": Allowed(1, None, "at least 1 environment step"),
+    **{name: Allowed(*LEARNING_RATE_RANGE, "from %g to %g" % LEARNING_RATE_RANGE)
+       for name in ("learning_rate", "learning_rate_limit")},
+    "sigma_init": Allowed(*SIGMA_INIT_RANGE, "from %g to %g" % SIGMA_INIT_RANGE),
+    "init_gain": Allowed(0, INIT_GAIN_MAX, "from 0 to %g" % INIT_GAIN_MAX),
+    "top_directions": Allowed(0, 1, "a share in (0, 1]", low_open=True),
+    "sigma_alpha": Allowed(0, 1, "from 0 to 1"),
+    **{name: Allowed(0, 1, "in (0, 1]", low_open=True) for name in ("sigma_decay", "learning_rate_decay")},
+    "weight_decay": Allowed(0, WEIGHT_DECAY_MAX, "from 0 to %g" % WEIGHT_DECAY_MAX),
+    "time_limit": Allowed(0.001, SECONDS_LIMIT, "from 0.001 to %d seconds" % SECONDS_LIMIT),
+    "silence_timeout": Allowed(3 * protocol.HEARTBEAT_S, SECONDS_LIMIT, "0 (wait forever) or from %g to %d seconds" % (
+        3 * protocol.HEARTBEAT_S, SECONDS_LIMIT), zero_too=True),
+    "job_timeout": Allowed(JOB_TIMEOUT_MIN_S, SECONDS_LIMIT, "0 (no limit) or from %g to %d seconds" % (
+        JOB_TIMEOUT_MIN_S, SECONDS_LIMIT), zero_too=True),
+    "target": Allowed(None, None, "a finite score"),
+    "seed_start": Allowed(0, 2**63 - 1, "from 0 to 2**63 - 1"),
+    **{name: Allowed(1, COUNT_LIMITS["steps"], "at least 1 step") for name in ("train_max_steps", "train_max_steps_final")},
+    "fall_penalty": Allowed(-SHAPING_LIMIT, SHAPING_LIMIT, "a finite number from -%g to %g" % (SHAPING_LIMIT, SHAPING_LIMIT)),
+    **{name: Allowed(0, PROGRESS_WEIGHT_MAX, "from 0 to %g" % PROGRESS_WEIGHT_MAX)
+       for name in ("progress_weight", "progress_weight_final")},
+}
+
 
 def check_values(settings):
-    """The checks of check_settings that need no file: every number sane, the game known; returns the game."""
+    """The checks of check_settings that need no file: every number in its range (ALLOWED, COUNT_LIMITS), the
+    rules across settings, the game known; returns the game."""
     check_types(settings)
     check_run_name(settings)
-    positive = ("num_worker", "num_worker_trial", "num_episode", "eval_episodes")
-    if not 0 <= settings.restarts <= 1000:
-        raise UsageError("--restarts must be from 0 to 1000, got %d" % settings.restarts)
     for name, limit in COUNT_LIMITS.items():
         value = getattr(settings, name)
         if value is not None and value > limit:
             raise UsageError("--%s %d is beyond any run this trains (at most %d)" % (name, value, limit))
-    if settings.eval_steps < 0:
-        raise UsageError("--eval_steps must be 0 (evaluate only at the stop) or more, got %d" % settings.eval_steps)
-    if settings.steps is not None and settings.steps < 1:
-        raise UsageError("--steps must be at least 1 environment step, got %d" % settings.steps)
-    for name in ("learning_rate", "learning_rate_limit"):
+    for name, allowed in ALLOWED.items():
         value = getattr(settings, name)
-        if value is not None and not LEARNING_RATE_RANGE[0] <= value <= LEARNING_RATE_RANGE[1]:
-            raise UsageError("--%s must be from %g to %g, got %s" % (name, *LEARNING_RATE_RANGE, value))
+        if value is not None and not allowed.admits(value):
+            raise UsageError("--%s must be %s, got %s" % (name, allowed.phrase, value))
+    check_options_apply(settings)
+    try:
+        game = game_of(settings)
+    except config.UnknownGameError as error:
+        raise UsageError(str(error)) from None
+    for refusal in setting_rule_refusals(settings, game):
+        raise UsageError(refusal)
+    return game
+
+
+def check_options_apply(settings):
+    """Refuse an optimizer's option given to another optimizer (es.OPTIMIZERS says which takes which)."""
     for name, option in OPTIMIZER_OPTION_SETTINGS.items():
         if getattr(settings, name) != SETTING_DEFAULTS[name] and option not in es.OPTIMIZERS[settings.optimizer].accepts:
             takers = [spec.name for spec in es.OPTIMIZERS.values() if option in spec.accepts]
             raise UsageError("--%s does not apply to -o %s; it applies to %s" % (
                 name, settings.optimizer, ", ".join("-o " + taker for taker in takers)))
-    for name in positive:
-        if getattr(settings, name) < 1:
-            raise UsageError("--%s must be at least 1, got %d" % (name, getattr(settings, name)))
-    if settings.popsize < 2:
-        raise UsageError("the population n x t must be at least 2: raise -n or -t")
-    if not SIGMA_INIT_RANGE[0] <= settings.sigma_init <= SIGMA_INIT_RANGE[1]:
-        raise UsageError("--sigma_init must be from %g to %g, got %s" % (*SIGMA_INIT_RANGE, settings.sigma_init))
-    if not 0 <= settings.init_gain <= INIT_GAIN_MAX:
-        raise UsageError("--init_gain must be from 0 to %g, got %s" % (INIT_GAIN_MAX, settings.init_gain))
-    if not 0 < settings.top_directions <= 1:
-        raise UsageError("--top_directions must be a share in (0, 1], got %s" % settings.top_directions)
-    if settings.sigma_alpha is not None and not 0 <= settings.sigma_alpha <= 1:
-        raise UsageError("--sigma_alpha must be from 0 to 1, got %s" % settings.sigma_alpha)
-    for name in ("sigma_decay", "learning_rate_decay"):  # per-generation factors
-        factor = getattr(settings, name)
-        if factor is not None and not 0 < factor <= 1:
-            raise UsageError("--%s must be in (0, 1], got %s" % (name, factor))
-    if settings.learning_rate_decay not in (None, 1.0) and settings.learning_rate_limit is None:
-        raise UsageError("--learning_rate_decay needs --learning_rate_limit, the rate where the decay stops "
-                         "(else it would stop at once, at the optimizer's preset or at --learning_rate)")
-    if settings.weight_decay is not None and not (0 <= settings.weight_decay <= WEIGHT_DECAY_MAX):
-        raise UsageError("--weight_decay must be from 0 to %g, got %s" % (WEIGHT_DECAY_MAX, settings.weight_decay))
-    if settings.generations is not None and settings.generations < 1:
-        raise UsageError("--generations must be at least 1, got %d" % settings.generations)
-    if settings.time_limit is not None and not 0.001 <= settings.time_limit <= SECONDS_LIMIT:
-        raise UsageError("--time_limit must be from 0.001 to %d seconds, got %s" % (SECONDS_LIMIT, settings.time_limit))
-    if not (settings.silence_timeout == 0 or 3 * protocol.HEARTBEAT_S <= settings.silence_timeout <= SECONDS_LIMIT):
-        raise UsageError("--silence_timeout must be 0 (wait forever) or from %g to %d seconds, got %s"
-                         % (3 * protocol.HEARTBEAT_S, SECONDS_LIMIT, settings.silence_timeout))
-    if not (settings.job_timeout == 0 or JOB_TIMEOUT_MIN_S <= settings.job_timeout <= SECONDS_LIMIT):
-        raise UsageError("--job_timeout must be 0 (no limit) or from %g to %d seconds, got %s"
-                         % (JOB_TIMEOUT_MIN_S, SECONDS_LIMIT, settings.job_timeout))
-    if settings.target is not None and not math.isfinite(settings.target):
-        raise UsageError("--target must be a finite score")
-    if not 0 <= settings.seed_start < 2**63:
-        raise UsageError("--seed_start must be from 0 to 2**63 - 1, got %d" % settings.seed_start)
-    if settings.resume and settings.fresh:
-        raise UsageError("--resume and --fresh contradict each other: pick one")
-    try:
-        game = game_of(settings)
-    except config.UnknownGameError as error:
-        raise UsageError(str(error)) from None
-    if settings.remove_alive_bonus > 0 and game.alive_bonus == 0:
-        raise UsageError("%s pays no alive bonus (config.py knows one for pybullet's walkers only): drop "
-                         "--remove_alive_bonus" % settings.game)
-    for name in ("train_max_steps", "train_max_steps_final"):
-        cap = getattr(settings, name)
-        if cap is not None and not 1 <= cap <= COUNT_LIMITS["steps"]:
-            raise UsageError("--%s must be at least 1 step, got %d" % (name, cap))
-    if settings.train_max_steps_final is not None and settings.train_max_steps is None:
-        raise UsageError("--train_max_steps_final moves the cap of --train_max_steps: give --train_max_steps too")
-    if not (math.isfinite(settings.fall_penalty) and abs(settings.fall_penalty) <= SHAPING_LIMIT):
-        raise UsageError("--fall_penalty must be a finite number from -%g to %g, got %s"
-                         % (SHAPING_LIMIT, SHAPING_LIMIT, settings.fall_penalty))
-    for name in ("progress_weight", "progress_weight_final"):
-        weight = getattr(settings, name)
-        if weight is not None and not (math.isfinite(weight) and 0 <= weight <= PROGRESS_WEIGHT_MAX):
-            raise UsageError("--%s must be from 0 to %g, got %s" % (name, PROGRESS_WEIGHT_MAX, weight))
-    if not 0 <= settings.progress_anneal_start <= settings.progress_anneal_end <= COUNT_LIMITS["generations"]:
-        raise UsageError("--progress_anneal_start and --progress_anneal_end must be generations with 0 <= start <= end, "
-                         "got %d and %d" % (settings.progress_anneal_start, settings.progress_anneal_end))
-    if (settings.progress_weight != 1.0 or settings.progress_weight_final not in (None, 1.0)) and game.alive_bonus == 0:
-        raise UsageError("%s is not one of pybullet's walkers, whose reward has a progress term: drop "
-                         "--progress_weight" % settings.game)
+
+
+def setting_rule_refusals(settings, game):
+    """What the rules across settings (and the game) refuse, each a one-line message."""
+    walker = game.alive_bonus != 0  # pybullet's walkers: the only rewards with an alive bonus and a progress term
     # ask() builds the population (popsize x parameters doubles) a few times over: refuse what cannot fit.
     population_bytes = 4 * 8 * settings.popsize * game.param_count
-    if population_bytes > machine_memory_bytes() // 2:
-        raise UsageError("a population of %d candidates of %d parameters needs about %.1f GiB, more than half of "
-                         "this machine's %.1f GiB: lower -n or -t" % (
-                             settings.popsize, game.param_count, population_bytes / 2**30, machine_memory_bytes() / 2**30))
-    try:
-        new_evolution(settings, game)
-    except ValueError as error:  # settings the optimizer itself refuses, e.g. no elite in a tiny population
-        raise UsageError("-o %s: %s: change -n, -t or the optimizer's settings" % (settings.optimizer, error)) from None
-    return game
+    rules = (
+        (settings.popsize < 2, "the population n x t must be at least 2: raise -n or -t"),
+        (settings.learning_rate_decay not in (None, 1.0) and settings.learning_rate_limit is None,
+         "--learning_rate_decay needs --learning_rate_limit, the rate where the decay stops (else it would stop at "
+         "once, at the optimizer's preset or at --learning_rate)"),
+        (settings.resume and settings.fresh, "--resume and --fresh contradict each other: pick one"),
+        (settings.remove_alive_bonus > 0 and not walker,
+         "%s pays no alive bonus (config.py knows one for pybullet's walkers only): drop --remove_alive_bonus"
+         % settings.game),
+        (settings.train_max_steps_final is not None and settings.train_max_steps is None,
+         "--train_max_steps_final moves the cap of --train_max_steps: give --train_max_steps too"),
+        (not 0 <= settings.progress_anneal_start <= settings.progress_anneal_end <= COUNT_LIMITS["generations"],
+         "--progress_anneal_start and --progress_anneal_end must be generations with 0 <= start <= end, got %d and %d"
+         % (settings.progress_anneal_start, settings.progress_anneal_end)),
+        ((settings.progress_weight != 1.0 or settings.progress_weight_final not in (None, 1.0)) and not walker,
+         "%s is not one of pybullet's walkers, whose reward has a progress term: drop --progress_weight"
+         % settings.game),
+        (population_bytes > machine_memory_bytes() // 2,
+         "a population of %d candidates of %d parameters needs about %.1f GiB, more than half of this machine's "
+         "%.1f GiB: lower -n or -t" % (settings.popsize, game.param_count, population_bytes / 2**30,
+                                        machine_memory_bytes() / 2**30)),
+    )
+    return [message for refused, message in rules if refused]
 
+
+def first_evolution(settings, game):
+    """A new run's Evolution; UsageError for settings the optimizer itself refuses (no elite in a tiny population)."""
+    try:
+        return new_evolution(settings, game)
+    except ValueError as error:
+        raise UsageError("-o %s: %s: change -n, -t or the optimizer's settings" % (settings.optimizer, error)) from None
 
 
 def journal_rows(checkpoint, journal, counts):
@@ -290,7 +297,6 @@ def journal_rows(checkpoint, journal, counts):
                          "damaged; start over with --fresh" % (journal, len(history), len(evaluations),
                                                               counts["history"], counts["evaluations"]))
     return {"history_rows": history[:counts["history"]], "evaluation_rows": evaluations[:counts["evaluations"]]}
-
 
 
 def load_resume_point(checkpoint, command_settings):

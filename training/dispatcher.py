@@ -20,56 +20,35 @@ from training.jobs import BATCH_LIMIT_VARIABLE, describe_job
 
 
 JOBS_AHEAD_PER_WORKER = 2  # a worker always has its next job queued, so no round trip is idle
-
-# Short episodes travel several to a message (JobDispatcher.batch_size): rank 0 spends about MESSAGE_COST_S of CPU
-# on a job of one candidate and its result (bench/master.py), and batches so that this is at most MASTER_LOAD_TARGET
-# of its time: 64 workers on 40 ms episodes (170 ms when they share 2 cores) get their share of 4 candidates in one
-# message, 2 workers one unless episodes take under 20 ms. (At 5% the 170 ms episodes went one or two to a message,
-# and rank 0 spent 81 and 99 microseconds a candidate against 65-80 at 1%, in 463-580 ms generations against
-# 461-562: bench/master.py, alternating runs.)
+# Short episodes travel several to a message (JobDispatcher.batch_size) so that rank 0's CPU on messages, about
+# MESSAGE_COST_S a job and its result, stays under MASTER_LOAD_TARGET of its time (bench/README.md: batching).
 MESSAGE_COST_S = 100e-6
-
 MASTER_LOAD_TARGET = 0.01
-
 STOP_GRACE_S = 10.0  # how long workers told to stop may take to answer: only an env stuck inside one step needs it
-
-# Once every job of a generation is given, a result only ends the generation if it is the last, and nothing waits on
-# the others: the master then sleeps up to this share of the generation so far, or of the last one if that was longer
-# (at most GATHER_SLEEP_MAX_S), between looks, so the last result waits unseen at most that share (bench/master.py:
-# fewer wake-ups of rank 0).
+# Once every job is given, only the last result ends a generation: between looks the master sleeps up to this share
+# of the generation so far (or of the last one, if longer), at most GATHER_SLEEP_MAX_S (bench/README.md: gathering).
 GATHER_LATENCY_SHARE = 0.02
-
 GATHER_SLEEP_MAX_S = 0.02
-
-# ...and before that, while the quickest of the last GATHER_QUIET_HISTORY gathers says no last result can come yet, it
-# sleeps half the time left to that moment (at most GATHER_QUIET_SLEEP_MAX_S, well under the heartbeat's second), so
-# the wake-ups of a generation do not grow with its length. A gather that answered a resync request clears that
-# history, so the next GATHER_QUIET_HISTORY gathers have no quiet stretch: a drifting worker waits on the master.
+# ...and while the quickest of the last GATHER_QUIET_HISTORY gathers says no last result can come yet, it sleeps half
+# the time left to that moment, at most GATHER_QUIET_SLEEP_MAX_S: a generation's wake-ups do not grow with its length.
+# A gather that answered a resync request clears that history: a drifting worker must not wait on a sleeping master.
 GATHER_QUIET_HISTORY = 3
-
 GATHER_QUIET_SLEEP_MAX_S = 0.25
-
 SILENCE_CHECK_S = 0.25  # how often the master compares every worker's clocks with the timeouts
-
 MASTER_ABSENCE_S = 2.0  # a gap this long between the master's looks at its inbox: it was not running
-
 INTERRUPTED = ("interrupted",)  # what a wait returns when a stop signal came first
-
 
 
 class RunEndingError(RuntimeError):
     """The master must end the whole job; the message, one line, says why (any traceback is elsewhere)."""
 
 
-
 class WorkerSilentError(RunEndingError):
     """A worker returned nothing for longer than --job_timeout; the message names its rank and job."""
 
 
-
 class WorkerFailedError(RunEndingError):
     """A worker reported a Failure; the message is its one-line account (rank, game, episode seed)."""
-
 
 
 def worker_failed(failure):
@@ -79,10 +58,8 @@ def worker_failed(failure):
     return WorkerFailedError(failure.text)
 
 
-
 class WorkersBusyError(RunEndingError):
     """Workers told to stop did not, within STOP_GRACE_S: an episode that long, or a hung simulator."""
-
 
 
 class JobDispatcher:
@@ -266,7 +243,6 @@ class JobDispatcher:
                         "its episode may never end" if stepping else "its environment may hang"))
 
 
-
 @dataclasses.dataclass
 class GenerationResults:
     """What a generation's results add up to, every part in candidate (or episode) order."""
@@ -276,7 +252,6 @@ class GenerationResults:
     episode_cap: int
     eval_rewards: Optional[np.ndarray]
     observation_stats: object  # model.ObservationStats, or None when observations are not normalised
-
 
 
 def summarise(settings, results):
@@ -314,7 +289,6 @@ def summarise(settings, results):
                              observation_stats)
 
 
-
 def evaluation_rewards(results):
     """The evaluation episodes' rewards by episode index (whatever order they arrived in), or None if none."""
     rewards = {}
@@ -324,13 +298,11 @@ def evaluation_rewards(results):
     return np.array([rewards[index] for index in sorted(rewards)]) if rewards else None
 
 
-
 def describe_ranks(ranks, hosts):
     """`rank 3 on host h2 is`, `ranks 3 on host h2, 4 on host h3 are`."""
     hosts = hosts or {}
     named = ", ".join("%d on host %s" % (rank, hosts.get(rank, "?")) for rank in sorted(ranks))
     return "rank%s %s %s" % ("s" if len(ranks) > 1 else "", named, "are" if len(ranks) > 1 else "is")
-
 
 
 def stop_workers(channel, reason, grace_s=STOP_GRACE_S):

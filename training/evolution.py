@@ -15,20 +15,18 @@ from training.settings import OPTIMIZER_OPTION_SETTINGS, SETTING_DEFAULTS
 TRAIN_STREAM, EVAL_STREAM, START_STREAM = 0, 1, 2  # episode seeds of training and evaluations; --init_gain's draw
 
 
-
 def model_module():
-    """model.py, imported on first use: it loads gymnasium and pybullet, which the launcher never needs."""
+    """model.py, imported on first use (the one way it is imported here): it loads gymnasium and pybullet, which
+    the launcher never needs, and pybullet's build-time banner on stderr is silenced."""
     with config.silenced_stdout(descriptors=(2,)):  # pybullet's build-time banner
         import model
     return model
-
 
 
 def episode_job_seed(run_seed, stream, generation, index):
     """The seed of one job's episodes, from the run seed and the job's place in the run only."""
     words = np.random.SeedSequence([run_seed, stream, generation, index]).generate_state(2)
     return int(words[0]) << 32 | int(words[1])
-
 
 
 def arrays_digest(*arrays):
@@ -39,7 +37,6 @@ def arrays_digest(*arrays):
     for array in arrays:
         checksum = zlib.crc32(memoryview(np.ascontiguousarray(array, dtype=np.float64)).cast("B"), checksum)
     return "%08x" % checksum
-
 
 
 class Evolution:
@@ -158,7 +155,6 @@ class Evolution:
         self._solutions = self._state_digest = self._normalization = None
 
 
-
 def _checked(state, key, kind, minimum=None, optional=False):
     """state[key] if it is a `kind` (an int counts as a float) of at least `minimum`; else ValueError."""
     value = state.get(key) if isinstance(state, dict) else None
@@ -169,7 +165,6 @@ def _checked(state, key, kind, minimum=None, optional=False):
     if not isinstance(value, kind) or isinstance(value, bool) or (minimum is not None and value < minimum):
         raise ValueError("its %s is %s" % (key, "missing" if value is None else "not valid"))
     return value
-
 
 
 def _checked_array(state, key, shape, optional=False):
@@ -183,7 +178,6 @@ def _checked_array(state, key, shape, optional=False):
     return value.astype(np.float64)
 
 
-
 def optimizer_options(settings):
     """The optimizer options the settings choose (unset ones are left to es.py's presets)."""
     options = {option: getattr(settings, name) for name, option in OPTIMIZER_OPTION_SETTINGS.items()
@@ -191,7 +185,6 @@ def optimizer_options(settings):
     if "learning_rate" in options and "learning_rate_limit" not in options:
         options["learning_rate_limit"] = options["learning_rate"]  # no decay below the rate given
     return options
-
 
 
 def new_evolution(settings, game):
@@ -203,13 +196,11 @@ def new_evolution(settings, game):
     return Evolution(optimizer, game.input_size if settings.obs_norm else None)
 
 
-
 def shaping_schedule_fraction(settings, generation):
     """How far the shaping's schedule has moved at `generation`: 0 up to --progress_anneal_start, 1 from
     --progress_anneal_end, linear between; a function of the generation only, so every rank and layout agree."""
     start, end = settings.progress_anneal_start, settings.progress_anneal_end
     return 1.0 if generation >= end else 0.0 if generation <= start else (generation - start) / (end - start)
-
 
 
 def on_shaping_schedule(settings, generation, value, final_value):
@@ -219,11 +210,9 @@ def on_shaping_schedule(settings, generation, value, final_value):
     return value + shaping_schedule_fraction(settings, generation) * (final_value - value)
 
 
-
 def training_progress_weight(settings, generation):
     """--progress_weight at `generation`: moved to --progress_weight_final on the shaping's schedule, when set."""
     return on_shaping_schedule(settings, generation, settings.progress_weight, settings.progress_weight_final)
-
 
 
 def training_max_steps(settings, generation):

@@ -1,12 +1,10 @@
 """What a job is: the jobs a generation is split into, the seed of a job's candidate, and how a failure names it."""
 
 from mpi import protocol
-import config
-from training.evolution import EVAL_STREAM, TRAIN_STREAM, episode_job_seed
+from training.evolution import EVAL_STREAM, TRAIN_STREAM, episode_job_seed, model_module
 
 
 BATCH_LIMIT_VARIABLE = "TRAIN_TEST_BATCH_LIMIT"  # tests: at most this many candidates a message
-
 
 
 def plan_jobs(settings, evolution):
@@ -21,11 +19,9 @@ def plan_jobs(settings, evolution):
     return jobs
 
 
-
 def evaluation_job(settings, generation, digest):
     """--eval_episodes fresh episodes of the distribution mean, seeded by the generation it is evaluated at."""
     return protocol.Job(generation, 0, settings.eval_episodes, 1, True, -1, digest)
-
 
 
 def candidate_seed(settings, job, index):
@@ -36,13 +32,10 @@ def candidate_seed(settings, job, index):
     return episode_job_seed(settings.seed_start, TRAIN_STREAM, job.generation, 0 if settings.common_seeds else index)
 
 
-
 def describe_job(settings, job):
     """`bullet_ant, generation 4, candidate 7, episode seed 123` (`candidates 4-7, episode seeds ...` for a
     batch): what a failure message names."""
-    with config.silenced_stdout(descriptors=(2,)):  # pybullet's banner, should model load it first here
-        import model
-    seeds = [model.episode_seed(candidate_seed(settings, job, index), episode)
+    seeds = [model_module().episode_seed(candidate_seed(settings, job, index), episode)
              for index in range(job.index, job.index + job.count) for episode in range(job.num_episode)]
     kind = "evaluation episode" if job.evaluation else "candidate"
     which = ("%s %d" % (kind, job.index) if job.count == 1 else

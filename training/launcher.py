@@ -23,7 +23,6 @@ def saved_generations(checkpoint):
     return None
 
 
-
 def generations_in_mean_file(path):
     """How many generations the mean in the run's NAME.json at `path` follows, or None if it cannot be read. The
     master writes it just after the checkpoint, so a kill between the two leaves it one generation behind."""
@@ -33,7 +32,6 @@ def generations_in_mean_file(path):
     except (OSError, ValueError, AttributeError):  # missing, damaged, not a document of ours
         return None
     return generation if isinstance(generation, int) and generation > 0 else None
-
 
 
 def resume_arguments(argv, resume=True):
@@ -52,7 +50,6 @@ def resume_arguments(argv, resume=True):
             continue
         words.append(word)
     return words + (["--resume"] if resume else [])
-
 
 
 def continue_command(argv, script="train.py", resume=True):

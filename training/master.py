@@ -13,13 +13,10 @@ import numpy as np
 import mpi.rank
 import run_files
 from mpi import protocol
-from training.checks import load_resume_point
 from training.dispatcher import (JobDispatcher, RunEndingError, describe_ranks, evaluation_rewards, stop_workers,
                                  summarise)
-from training.evolution import new_evolution
 from training.jobs import evaluation_job, plan_jobs
 from training.record import LogWriteError, RunRecord, log_writes
-from training.settings import ignored_on_resume
 
 
 @dataclasses.dataclass
@@ -39,7 +36,6 @@ class GenerationSummary:
     num_workers: int
 
 
-
 def stop_reason(settings, evolution, last_eval_score, invocation_elapsed_s, train_steps_total):
     if settings.target is not None and last_eval_score is not None and last_eval_score >= settings.target:
         return "evaluation %.2f reached the target %.2f" % (last_eval_score, settings.target)
@@ -52,34 +48,19 @@ def stop_reason(settings, evolution, last_eval_score, invocation_elapsed_s, trai
     return None
 
 
+def run_master(channel, start, hosts=None):
+    """Rank 0: run the generation loop from `start` (checks.StartPoint) until a stop; `hosts`, the host of each rank.
 
-def run_master(channel, settings, game, names_given=frozenset(), hosts=None):
-    """Run the generation loop; `names_given` are the settings the command line spelled out, `hosts`
-    the host of each rank."""
+    The messages, in order: Start to every worker; each generation, Jobs out and Results in (with Heartbeats
+    from busy workers, a ResyncRequest answered by a Resync, a Failure that ends the run), then Conclude to
+    every worker; at the end Stop, answered by each worker's Stop (stop_workers). A run-ending error leaves
+    with its one line (RunEndingError); a rank that cannot be reached ends the job without the Stop.
+    """
     interrupted = []
     for signum in mpi.rank.STOP_SIGNALS:
         signal.signal(signum, lambda number, _frame: interrupted.append(number))
-
-    record = RunRecord(settings, game)
-    if settings.resume:
-        command_settings, (settings, game, evolution, saved) = settings, load_resume_point(
-            record.paths["checkpoint"], settings)
-        for note in ignored_on_resume(command_settings, settings, set(names_given)):
-            print(note, flush=True)
-        record.settings = settings
-        record.restore(saved)
-        print("resuming %s after generation %d" % (settings.run_name, evolution.generation - 1), flush=True)
-    else:
-        evolution = new_evolution(settings, game)
-        # --fresh: no file of the old run may pass for the new one's, and none is lost before the new run
-        # has a generation on disk: they wait in NAME.replaced/ until then.
-        if run_files.set_aside(record.replaceable_places(), record.aside_directory):
-            print("--fresh: the old run's files are in %s until this run saves its first generation"
-                  % record.aside_directory, flush=True)
-    run_files.remove_unfinished_writes(record.paths.values())  # left by a run killed while saving
-    with log_writes(record):
-        record.rewrite_journal()  # the rows the run has, none past its checkpoint (none at all for a new run)
-
+    settings, game, evolution = start.settings, start.game, start.evolution
+    record = open_record(start)
     worker_ranks = range(1, channel.size)
     channel.send_to_each(protocol.Start(settings, evolution.state()), worker_ranks)
     print("%s: %s, %d parameters, population %d, %d workers, %d episode(s) per fitness, logs in %s"
@@ -92,38 +73,9 @@ def run_master(channel, settings, game, names_given=frozenset(), hosts=None):
         try:
             reason = run_generations(channel, settings, record, evolution, dispatcher, interrupted)
         except RunEndingError as error:
-            if evolution.generation > 0 and not os.path.exists(record.paths["best"]):
-                print("note: no %s was written; `--resume --generations %d` continues the run and evaluates the "
-                      "mean when it stops" % (record.paths["best"], evolution.generation + 1), flush=True)
-            if isinstance(error, LogWriteError):
-                raise
-            try:
-                record.write_tables(evolution)  # every row the journal has, for whoever looks next
-            except OSError:
-                pass
-            saved = ("generation %d is saved in %s; continue with --resume" % (
-                record.saved_generations - 1, record.paths["current"]) if record.saved_generations else
-                "no generation was saved")
-            raise type(error)("%s; %s" % (error, saved)) from None
-        if dispatcher.resyncs:
-            print("resynchronised a worker's optimizer replica %d time(s): its numpy/BLAS results differ from rank 0's"
-                  % dispatcher.resyncs, flush=True)
+            raise_with_what_is_saved(error, record, evolution)
         unreachable = dispatcher.unreachable_ranks()
-        if evolution.generation > 0:
-            if unreachable:
-                print("note: no evaluation at the stop: %s silent" % describe_ranks(unreachable, hosts), flush=True)
-            elif needs_stop_evaluation(record, evolution):
-                evaluate_at_stop(settings, record, evolution, dispatcher, interrupted)
-            with log_writes(record):
-                record.write_tables(evolution)
-                record.journal.sync()  # a clean stop leaves everything on disk: the rows, then the checkpoint
-                run_files.sync_file(record.paths["checkpoint"])
-            print("stopped: %s; generation %d is saved in %s (continue with --resume)"
-                  % (reason, evolution.generation - 1, record.paths["current"]), flush=True)
-        else:
-            if not settings.resume and run_files.put_back(record.replaceable_places(), record.aside_directory):
-                print("the old run's files are back in %s" % settings.log_dir, flush=True)
-            print("stopped: %s before any generation completed" % reason, flush=True)
+        close_run(settings, record, evolution, dispatcher, interrupted, reason, unreachable, hosts)
     finally:
         record.close_sinks()
         record.journal.close()
@@ -136,6 +88,64 @@ def run_master(channel, settings, game, names_given=frozenset(), hosts=None):
     stop_workers(channel, reason)
     return 0
 
+
+def open_record(start):
+    """The run's RunRecord, its files made ready: a resume's rows taken back, a --fresh start's old files set aside,
+    what a killed save left removed, the journal made the rows the run has."""
+    record = RunRecord(start.settings, start.game)
+    if start.saved is not None:
+        for note in start.notes:
+            print(note, flush=True)
+        record.restore(start.saved)
+        print("resuming %s after generation %d" % (start.settings.run_name, start.evolution.generation - 1), flush=True)
+    # --fresh: no file of the old run may pass for the new one's, and none is lost before the new run
+    # has a generation on disk: they wait in NAME.replaced/ until then.
+    elif run_files.set_aside(record.replaceable_places(), record.aside_directory):
+        print("--fresh: the old run's files are in %s until this run saves its first generation"
+              % record.aside_directory, flush=True)
+    run_files.remove_unfinished_writes(record.paths.values())  # left by a run killed while saving
+    with log_writes(record):
+        record.rewrite_journal()  # the rows the run has, none past its checkpoint (none at all for a new run)
+    return record
+
+
+def raise_with_what_is_saved(error, record, evolution):
+    """Re-raise a run-ending error with what is on disk and how to go on, the tables brought up to date first."""
+    if evolution.generation > 0 and not os.path.exists(record.paths["best"]):
+        print("note: no %s was written; `--resume --generations %d` continues the run and evaluates the "
+              "mean when it stops" % (record.paths["best"], evolution.generation + 1), flush=True)
+    if isinstance(error, LogWriteError):
+        raise error
+    try:
+        record.write_tables(evolution)  # every row the journal has, for whoever looks next
+    except OSError:
+        pass
+    saved = ("generation %d is saved in %s; continue with --resume" % (
+        record.saved_generations - 1, record.paths["current"]) if record.saved_generations else
+        "no generation was saved")
+    raise type(error)("%s; %s" % (error, saved)) from None
+
+
+def close_run(settings, record, evolution, dispatcher, interrupted, reason, unreachable, hosts):
+    """After the last generation: the evaluation at the stop if due, everything synced, the `stopped:` line."""
+    if dispatcher.resyncs:
+        print("resynchronised a worker's optimizer replica %d time(s): its numpy/BLAS results differ from rank 0's"
+              % dispatcher.resyncs, flush=True)
+    if evolution.generation == 0:
+        if not settings.resume and run_files.put_back(record.replaceable_places(), record.aside_directory):
+            print("the old run's files are back in %s" % settings.log_dir, flush=True)
+        print("stopped: %s before any generation completed" % reason, flush=True)
+        return
+    if unreachable:
+        print("note: no evaluation at the stop: %s silent" % describe_ranks(unreachable, hosts), flush=True)
+    elif needs_stop_evaluation(record, evolution):
+        evaluate_at_stop(settings, record, evolution, dispatcher, interrupted)
+    with log_writes(record):
+        record.write_tables(evolution)
+        record.journal.sync()  # a clean stop leaves everything on disk: the rows, then the checkpoint
+        run_files.sync_file(record.paths["checkpoint"])
+    print("stopped: %s; generation %d is saved in %s (continue with --resume)"
+          % (reason, evolution.generation - 1, record.paths["current"]), flush=True)
 
 
 def run_generations(channel, settings, record, evolution, dispatcher, interrupted):
@@ -190,7 +200,6 @@ def run_generations(channel, settings, record, evolution, dispatcher, interrupte
     return reason
 
 
-
 def finish_generation(record, evolution, evolution_state, summary, started_at):
     """Record and checkpoint a concluded generation; `evolution_state` is its state before the next ask."""
     elapsed_s = record.elapsed_before_s + time.monotonic() - started_at
@@ -200,14 +209,12 @@ def finish_generation(record, evolution, evolution_state, summary, started_at):
     run_files.remove_aside(record.aside_directory)  # --fresh: the new run is on disk, the old one can go
 
 
-
 def needs_stop_evaluation(record, evolution):
     """True unless the mean the run stops with has been evaluated: by the last generation, or by an earlier stop."""
     if record.history_rows and record.history_rows[-1]["eval_score"] is not None:
         return False
     last = record.evaluation_rows[-1] if record.evaluation_rows else None
     return not (last is not None and last["at_stop"] and last["generation"] == evolution.generation)
-
 
 
 def evaluate_at_stop(settings, record, evolution, dispatcher, interrupted):

@@ -20,11 +20,9 @@ from training.evolution import model_module
 
 
 SYNC_INTERVAL_S = 1.0  # how often the journal and checkpoint are synced to disk (a kill needs no sync; a power cut)
-
 # .hist.json and .log.json, which the journal can always rebuild, are rewritten during a run at most this often
 # (and whole at every stop): early in a run a rewrite would otherwise come every generation.
 TABLE_REWRITE_INTERVAL_S = 1.0
-
 
 
 def package_versions():
@@ -36,7 +34,6 @@ def package_versions():
         except importlib.metadata.PackageNotFoundError:
             versions[package] = None
     return versions
-
 
 
 class RunRecord:
@@ -261,7 +258,6 @@ class RunRecord:
                 self.rewritten_at[role] = now
 
 
-
 def named_row(columns, row):
     """A row as a dict keyed by `columns`; a positional list (older checkpoints) is zipped, missing columns None."""
     if isinstance(row, dict):
@@ -269,21 +265,17 @@ def named_row(columns, row):
     return {column: row[index] if index < len(row) else None for index, column in enumerate(columns)}
 
 
-
 def positional_rows(columns, rows):
     """Named rows as the lists .hist.json and .log.json hold, in `columns`' order."""
     return [[row.get(column) for column in columns] for row in rows]
-
 
 
 def normalization_json(normalization):
     return None if normalization is None else normalization.to_json()
 
 
-
 class LogWriteError(RunEndingError):
     """A file in log/ could not be written (a full disk, most often); what is on disk is whole."""
-
 
 
 @contextlib.contextmanager

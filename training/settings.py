@@ -23,10 +23,8 @@ OPTIMIZER_OPTION_SETTINGS = {"sigma_decay": "sigma_decay", "antithetic": "antith
                              "top_directions": "top_directions", "sigma_alpha": "sigma_alpha"}
 
 
-
 class UsageError(Exception):
     """A mistake on the command line; reported in one line with exit status 2."""
-
 
 
 @dataclasses.dataclass
@@ -167,9 +165,7 @@ class Settings:
                                   self.seed_start)
 
 
-
 SETTING_DEFAULTS = {field.name: field.default for field in dataclasses.fields(Settings)}
-
 
 
 def network_tag(settings):
@@ -178,7 +174,6 @@ def network_tag(settings):
     tag = "" if settings.hidden is None else "-h" + settings.hidden.replace(",", "-")
     tag += "" if settings.activation is None else "-" + settings.activation
     return tag + {None: "", True: "-time", False: "-notime"}[settings.time_input]
-
 
 
 def hidden_layers(text):
@@ -192,7 +187,6 @@ def hidden_layers(text):
     return ",".join(map(str, sizes)) or "0"
 
 
-
 def logger_names(text):
     """`csv,tensorboard` -> ('csv', 'tensorboard'); '' or `none` -> ()."""
     names = tuple(name for name in text.split(",") if name and name != "none")
@@ -203,14 +197,12 @@ def logger_names(text):
     return tuple(dict.fromkeys(names))
 
 
-
 def file_name(text):
     """A name for a run's files: letters, digits, `.`, `_`, `+` and `-`, not starting with `.`."""
     if not text or text.startswith(".") or run_files.safe_file_name(text) != text or len(text) > 200:
         raise argparse.ArgumentTypeError("expected a name of letters, digits, '.', '_', '+' and '-' not starting "
                                          "with '.', got %s" % cli.quoted(text))
     return text
-
 
 
 def fraction(text):
@@ -224,7 +216,6 @@ def fraction(text):
     return value
 
 
-
 def layer_sizes(hidden):
     """The hidden sizes a --hidden value names, () for '0'; None if it names none."""
     try:
@@ -236,7 +227,6 @@ def layer_sizes(hidden):
     return sizes if all(0 < size <= 100_000 for size in sizes) and len(sizes) <= 16 else None
 
 
-
 def game_of(settings):
     """The game a run trains: the named game, played by the network its settings choose."""
     game = config.get_game(settings.game)
@@ -245,13 +235,11 @@ def game_of(settings):
     return config.with_network(game, hidden, settings.activation, time_factor)
 
 
-
 # What a resume takes from its own command line; everything else comes from the checkpoint.
 # The layout (-n, -t) is the command's too: the launcher started its ranks, and n x t is in the run's name.
 INVOCATION_SETTINGS = ("num_worker", "num_worker_trial", "generations", "target", "time_limit", "job_timeout",
                        "silence_timeout",
                        "log_dir", "restarts", "logger", "hostfile")
-
 
 
 def switch(text):
@@ -264,12 +252,10 @@ def switch(text):
     raise argparse.ArgumentTypeError("expected 1 or 0, got %s" % cli.quoted(text))
 
 
-
 def value_type(field):
     """int for `int` and `Optional[int]`, and so on."""
     arguments = [argument for argument in typing.get_args(field.type) if argument is not type(None)]
     return arguments[0] if arguments else field.type
-
 
 
 def build_parser():
@@ -290,10 +276,20 @@ def build_parser():
     return parser
 
 
+def parse_command(argv):
+    """(Settings, the names of the settings `argv` spells out), from one parse: the recipe fills the others."""
+    not_given = object()  # not a string, so argparse leaves it as it is
+    parser = build_parser()
+    parser.set_defaults(**{field.name: not_given for field in dataclasses.fields(Settings)})
+    parsed = vars(parser.parse_args(argv))
+    names_given = frozenset(name for name, value in parsed.items() if value is not not_given)
+    settings = Settings(**{name: value for name, value in parsed.items() if name in names_given})
+    return with_recipe(settings, names_given), names_given
+
 
 def parse_settings(argv):
-    return with_recipe(Settings(**vars(build_parser().parse_args(argv))), settings_given(argv))
-
+    """The Settings of a command line (parse_command's, without the names)."""
+    return parse_command(argv)[0]
 
 
 def with_recipe(settings, names_given):
@@ -309,16 +305,6 @@ def with_recipe(settings, names_given):
     return dataclasses.replace(settings, **{name: value for name, value in chosen.items() if name not in names_given})
 
 
-
-def settings_given(argv):
-    """The names of the settings `argv` spells out, defaults left out."""
-    not_given = object()  # not a string, so argparse leaves it as it is
-    parser = build_parser()
-    parser.set_defaults(**{field.name: not_given for field in dataclasses.fields(Settings)})
-    return {name for name, value in vars(parser.parse_args(argv)).items() if value is not not_given}
-
-
-
 def recipe_flags(game_name):
     """A game's recipe as the flags that spell it out, for the README's table."""
     recipe = dict(config.TRAINING_RECIPES[game_name])
@@ -329,7 +315,6 @@ def recipe_flags(game_name):
     for name, value in recipe.items():
         words.append(flags[name] if value is True else "%s %s" % (flags[name], "0" if value is False else value))
     return " ".join(words)
-
 
 
 def settings_from_checkpoint(saved, **overrides):
@@ -345,7 +330,6 @@ def settings_from_checkpoint(saved, **overrides):
     return Settings(**dict(taken, **overrides))
 
 
-
 def setting_of_its_kind(field, value):
     """`value` as `field`'s kind (a JSON list for a tuple, an int for a float); TypeError if it is not one."""
     kind = value_type(field)
@@ -358,7 +342,6 @@ def setting_of_its_kind(field, value):
     if isinstance(value, kind) and (kind is bool or not isinstance(value, bool)):
         return value
     raise TypeError("its setting %s is not a %s" % (field.name, kind.__name__))
-
 
 
 def ignored_on_resume(command_settings, saved_settings, names_given):

@@ -10,10 +10,9 @@ import sys
 import time
 import traceback
 
-import config
 import mpi.rank
 from mpi import protocol
-from training.evolution import Evolution, training_max_steps, training_progress_weight
+from training.evolution import Evolution, model_module, training_max_steps, training_progress_weight
 from training.jobs import candidate_seed, describe_job
 from training.settings import game_of
 
@@ -21,16 +20,19 @@ from training.settings import game_of
 # How often a worker in an episode looks for the master's Stop, between two env steps: a look is an MPI progress
 # pass of some microseconds, which every step of a 1 ms env would feel; a stop waits for it at most this long.
 STOP_LOOK_S = 0.1
-
 FAILURE_GRACE_S = 10.0  # how long a failed worker waits for the master to end the job before it does
-
 PERTURB_REPLICA_VARIABLE = "TRAIN_TEST_PERTURB_REPLICA_OF_RANK"  # tests: make one worker's replica drift
-
 RESYNC_DELAY_VARIABLE = "TRAIN_TEST_RESYNC_DELAY_S"  # tests: how long that worker waits before it asks for a resync
 
 
-
 def run_worker(channel):
+    """Ranks 1..N: build the replica the master's Start holds, then take its messages until a Stop.
+
+    The messages: Start (or an early Stop) first; then Jobs, each answered by one Result (a Heartbeat each
+    HEARTBEAT_S while a job runs); a Job whose digest this replica does not share sends a ResyncRequest and takes
+    the Resync's state; each Conclude advances the replica; a Stop, seen even between two env steps, is answered
+    by a Stop. A failure is sent as a Failure (report_failure), for the master to end the job.
+    """
     # pybullet prints from C to stdout when it connects; keep the master's log clean.
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
@@ -42,12 +44,10 @@ def run_worker(channel):
         channel.flush()
         return 0
     settings = start.settings
-    with config.silenced_stdout(descriptors=(2,)):  # pybullet's build-time banner, once per rank
-        import model
-
-        game = game_of(settings)
-        policy = model.make_model(game)
-        env = model.make_env(game)
+    model = model_module()
+    game = game_of(settings)
+    policy = model.make_model(game)
+    env = model.make_env(game)
     evolution = Evolution.from_state(settings, game, start.evolution_state)
     if os.environ.get(PERTURB_REPLICA_VARIABLE) == str(channel.rank):  # fault injection for the tests
         evolution.optimizer.set_mu(evolution.optimizer.current_param() + 1e-9)
@@ -110,7 +110,6 @@ def run_worker(channel):
     return 0
 
 
-
 def take_from_master(channel, inbox):
     """Append to `inbox`, in order, every message the master sent that has arrived. Its Heartbeats are not
     kept: that the master is there is all they say, and receiving one has already restarted the silence clock."""
@@ -119,7 +118,6 @@ def take_from_master(channel, inbox):
         if not isinstance(arrived[1], protocol.Heartbeat):
             inbox.append(arrived[1])
         arrived = channel.poll(protocol.MASTER_RANK)
-
 
 
 def resynchronise(channel, settings, game, job, inbox, check_master_heard):
@@ -144,15 +142,13 @@ def resynchronise(channel, settings, game, job, inbox, check_master_heard):
     return evolution
 
 
-
 def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbeat=None):
     """The episodes of a job's candidates, one after another. Training episodes gather observation
     statistics and score the shaped reward (--remove_alive_bonus, --fall_penalty, --progress_weight,
     capped at --train_max_steps); evaluations score the env's own reward over its whole episode.
     `heartbeat` is called after every step (it tells the master this rank is alive, and raises StopArrived once the
     master has said stop)."""
-    import model
-
+    model = model_module()
     started_at = time.perf_counter()
     training = not job.evaluation
     policy.set_observation_normalization(evolution.observation_normalization())
@@ -190,15 +186,12 @@ def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbea
                                tuple(stats) if training and settings.obs_norm else None)
 
 
-
 class RolloutError(RuntimeError):
     """An environment or policy failed on a worker; the message names rank, game and seed."""
 
 
-
 class StopArrived(Exception):
     """Raised between two env steps of a worker's job when the master's Stop is in its inbox: the job is given up."""
-
 
 
 def report_failure(channel, error):
