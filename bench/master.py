@@ -22,7 +22,7 @@ its share of a core with the workers.
 Every rank may run on every core. `--own_core` gives rank 0 a core of its own (its first allowed
 CPU; the workers get the others), as a master has on a cluster whose workers run elsewhere: its
 core is then idle between messages, and on this virtual machine each wake-up from an idle core
-costs it far more CPU than on a busy one (README). A machine with one CPU cannot pin, and says so.
+costs it far more CPU than on a busy one (bench/README.md). A machine with one CPU cannot pin, and says so.
 
 Length section: 2 workers, `-t 4`, OneStep-v0 (an episode of one step, no sleep: a generation
 is the trainer's own overhead) for --length_generations; from the run's .hist.json, the median

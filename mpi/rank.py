@@ -200,7 +200,7 @@ def keep_freed_memory():
     returns them on free, or trims them off the heap's top, so each new array is mapped again and faults in
     page by page. With blocks up to 32 MB taken from the heap and up to 64 MB of free heap kept (the values
     glibc's own adaptive rule ends at), the same pages serve every generation: in bench/master.py at 64
-    workers rank 0's CPU a candidate fell by about a sixth and the workers' CPU by as much (README). The
+    workers rank 0's CPU a candidate fell by about a sixth and the workers' CPU by as much (bench/README.md). The
     values computed are the same to the bit. Not glibc (no mallopt): nothing changes."""
     try:
         mallopt = ctypes.CDLL(None).mallopt

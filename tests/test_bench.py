@@ -4,6 +4,7 @@ Their figures are checked only where a figure does not depend on the machine's s
 bytes a worker receives); timings are only checked for being there.
 """
 
+import pytest
 import os
 import re
 import subprocess
@@ -24,6 +25,7 @@ def table_rows(output, first_column_pattern):
     return [line.split() for line in output.splitlines() if re.match(first_column_pattern, line)]
 
 
+@pytest.mark.slow
 def test_traffic_per_generation_does_not_grow_with_the_network():
     for observation_size in (0, 28):
         rows = table_rows(run_bench("traffic.py", "--sizes", "10", "1000", "--generations", "2",
@@ -38,6 +40,7 @@ def test_traffic_per_generation_does_not_grow_with_the_network():
             assert sizes[1000][0] > sizes[10][0], optimizer          # only the one-off start message grows
 
 
+@pytest.mark.slow
 def test_scaling_prints_both_layouts():
     rows = table_rows(run_bench("scaling.py", "--games", "bullet_racecar", "--generations", "2",
                                 "--population", "4"), r"bullet_racecar\s")
@@ -60,12 +63,14 @@ def test_rastrigin_ranks_all_four_optimizers():
     assert sorted(re.findall(r"(CMA-ES|PEPG|OpenAI-ES|GA) \(", ranking)) == ["CMA-ES", "GA", "OpenAI-ES", "PEPG"]
 
 
+@pytest.mark.slow
 def test_solve_rate_reports_every_seed():
     output = run_bench("solve_rate.py", "--seeds", "0", "1", "--", "cartpole_swingup", "-n", "1", "-t", "4",
                        "--generations", "2", "--eval_steps", "1", "--eval_episodes", "2")
     assert [row[0] for row in table_rows(output, r"\s+\d+\s+-?[0-9.]+\s")] == ["0", "1"]
 
 
+@pytest.mark.slow
 def test_learning_reports_every_seed_and_draws_its_curve(tmp_path):
     png = tmp_path / "curve.png"
     output = run_bench("learning.py", "bullet_hopper", "--steps", "600", "--seeds", "0", "1", "--episodes", "2",
@@ -77,6 +82,7 @@ def test_learning_reports_every_seed_and_draws_its_curve(tmp_path):
     assert png.stat().st_size > 10_000 and "learning curves: %s" % png in output
 
 
+@pytest.mark.slow
 def test_master_prints_rank_zeros_cpu_and_the_long_run_ratio():
     output = run_bench("master.py", "--quick", timeout=120)
     cpu_rows = table_rows(output, r"\s+\d+\s+\d+\s+[0-9.]+\s")
@@ -88,6 +94,7 @@ def test_master_prints_rank_zeros_cpu_and_the_long_run_ratio():
     assert output.count("command: python ") == 3
 
 
+@pytest.mark.slow
 def test_master_can_give_rank_zero_a_core_of_its_own():
     output = run_bench("master.py", "--quick", "--own_core", timeout=120)
     if len(os.sched_getaffinity(0)) < 2:
@@ -97,6 +104,7 @@ def test_master_can_give_rank_zero_a_core_of_its_own():
     assert len(table_rows(output, r"\s+\d+\s+\d+\s+[0-9.]+\s")) == 2
 
 
+@pytest.mark.slow
 def test_master_phases_names_where_rank_zeros_cpu_goes():
     output = run_bench("master_phases.py", "--workers", "2", "--generations", "4", "--own_core", timeout=120)
     pinned = "rank 0 on CPU %d, the workers on CPU " % min(os.sched_getaffinity(0))

@@ -102,6 +102,7 @@ def forged(document):
     return run_files.encode_checkpoint(document)
 
 
+@pytest.mark.slow
 def test_every_damaged_or_foreign_checkpoint_is_refused_in_one_line(tmp_path, saved_run):
     log_dir, checkpoint, _ = saved_run
     original = (log_dir / (NAME + ".ckpt")).read_bytes()
@@ -163,6 +164,7 @@ def test_every_damaged_or_foreign_checkpoint_is_refused_in_one_line(tmp_path, sa
         (tmp_path / (NAME + ".ckpt")).write_bytes(original)
 
 
+@pytest.mark.slow
 def test_an_old_checkpoint_converts_only_when_trusted_and_then_resumes_as_the_uninterrupted_run(tmp_path, saved_run):
     log_dir, checkpoint, straight = saved_run
     settings = training.settings.settings_from_checkpoint(checkpoint["settings"])
@@ -195,6 +197,7 @@ RESUMED_CASES = [
 @pytest.mark.slow
 @pytest.mark.parametrize("optimizer, popsize, flags", RESUMED_CASES,
                          ids=["%s-%d%s" % (case[0], case[1], "".join(case[2])) for case in RESUMED_CASES])
+@pytest.mark.slow
 def test_a_resumed_run_is_the_uninterrupted_one_for_every_optimizer_and_layout(tmp_path, optimizer, popsize, flags):
     common = [GAME, "-o", optimizer, "-e", "1", "--eval_steps", "2", "--eval_episodes", "2", "-s", "1"] + flags
     layouts = [["-n", "1", "-t", str(popsize)], ["-n", "2", "-t", str(popsize // 2)],

@@ -69,6 +69,7 @@ def launch(mode, cluster, log_dir):
     }[mode]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["--hostfile", "HYDRA_HOST_FILE", "mpirun -np 1", "mpirun -np 5"])
 def test_every_launch_mode_runs_on_every_host(cluster, single_host_run, tmp_path, mode):
     command, extra_env = launch(mode, cluster, tmp_path)
@@ -89,6 +90,7 @@ def test_every_launch_mode_runs_on_every_host(cluster, single_host_run, tmp_path
     assert load(tmp_path, RUN, ".json")["params"] == load(single_host_run, RUN, ".json")["params"]
 
 
+@pytest.mark.slow
 def test_a_lone_rank_far_from_its_mpirun_says_what_to_run(cluster, tmp_path):
     """`mpirun -f HOSTS -np 1` whose rank lands on another host than mpirun's cannot see the hosts."""
     train = script_command("train.py", *ARGS) + ["--log_dir", str(tmp_path)]
@@ -161,6 +163,7 @@ def slurm_layouts(output):
     return layouts
 
 
+@pytest.mark.slow
 def test_slurm_on_one_machine_trains_the_same_run(tmp_path):
     """A private one-node Slurm: srun --mpi=pmi2, an sbatch script and train.py's own mpiexec inside an
     allocation all give the plain run's history, and a lone srun task refuses in one line."""
@@ -169,6 +172,7 @@ def test_slurm_on_one_machine_trains_the_same_run(tmp_path):
     assert "error: this is the only task of a Slurm job step" in output
 
 
+@pytest.mark.slow
 def test_slurm_across_the_hosts_trains_the_same_run(cluster, tmp_path):
     """The same with a slurmd on each namespace host and the controller on h1: every mode puts ranks on all three
     hosts, and MPI's bytes cross the h2-h3 link (where neither Slurm's nor Hydra's control traffic goes)."""

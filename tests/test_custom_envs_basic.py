@@ -154,6 +154,7 @@ def test_cartpole_rgb_frame_shows_cart_and_pole():
 # ---------------------------------------------------------------- racecar
 
 
+@pytest.mark.slow
 def test_racecar_same_seed_same_reward_first_episode_and_second_instance_included(racecar):
     fresh_total = run_episode(racecar, 7, random_policy(0, 2))[0]
     run_episode(racecar, 8, random_policy(1, 2))
@@ -193,6 +194,7 @@ def steer_to_ball(observation):
     return np.array([1.0, np.clip(math.atan2(observation[1], observation[0]), -1.0, 1.0)])
 
 
+@pytest.mark.slow
 def test_racecar_episodes_that_hit_the_ball_do_not_depend_on_earlier_episodes(racecar):
     # Contacts between car and ball made pybullet's results depend on the env's history
     # until contact pairs were sorted; a trainer hands episodes to whichever env is free.

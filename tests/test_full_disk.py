@@ -61,6 +61,7 @@ def parameter_file(tmp_path):
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("video", ["out.mp4", "out.gif"])
 def test_model_record_on_a_full_disk(video, full_disk, parameter_file):
     target = full_disk / video

@@ -16,6 +16,7 @@ starting an MPI run.
 FIFO and /dev/zero cases run as real processes (`python model.py ...`) below.
 """
 
+import pytest
 import json
 import os
 import random
@@ -374,6 +375,7 @@ def parameter_files(rng):
     return files
 
 
+@pytest.mark.slow
 def test_fuzz_model_parameter_files_and_command_lines(tmp_path):
     rng = random.Random(20261216)
     cases = Cases(tmp_path, "model")
@@ -505,6 +507,7 @@ def history_files(rng):
     return files
 
 
+@pytest.mark.slow
 def test_fuzz_plot_progress_history_files_and_command_lines(tmp_path):
     rng = random.Random(1216)
     cases = Cases(tmp_path, "plot_progress")
@@ -613,6 +616,7 @@ def test_model_refuses_what_is_not_a_sane_regular_file(device, tmp_path):
     _assert_refused(run_script("model.py", GAME, path, timeout=30), fragment, "regular file" if device != "big" else "")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("device", ["fifo history", "fifo evaluations", "/dev/zero", "/dev/urandom"])
 def test_plot_progress_refuses_what_is_not_a_regular_file(device, tmp_path):
     prefix = tmp_path / "run"

@@ -292,6 +292,7 @@ def test_a_pybullet_episode_does_not_depend_on_the_episode_its_env_played_before
         assert played(job(6), env).episode_rewards == fresh, before
 
 
+@pytest.mark.slow
 def test_normalised_history_does_not_depend_on_the_layout(tmp_path):
     layouts = [(["-n", "1", "-t", "8"], ()), (["-n", "2", "-t", "4"], ()), (["-n", "4", "-t", "2"], (MPIEXEC, "-n", "3"))]
     histories, normalizations = [], []
@@ -304,6 +305,7 @@ def test_normalised_history_does_not_depend_on_the_layout(tmp_path):
     assert len(normalizations[0]["mean"]) == 15 and min(normalizations[0]["std"]) > 0
 
 
+@pytest.mark.slow
 def test_normalised_resume_equals_the_uninterrupted_run_and_counts_steps(tmp_path):
     run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--generations", "5"], tmp_path / "straight")
     run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--generations", "2"], tmp_path / "resumed")
@@ -318,6 +320,7 @@ def test_normalised_resume_equals_the_uninterrupted_run_and_counts_steps(tmp_pat
     assert all(row["steps"] > row["train_steps"] for row in rows if row["eval_score"] is not None)
 
 
+@pytest.mark.slow
 def test_top_directions_and_a_fixed_sigma_keep_one_history_for_every_layout_and_across_a_resume(tmp_path):
     """--top_directions 0.5 (2 of the 4 pairs of population 8) and --sigma_alpha 0 over real MPI ranks: one run
     straight, one stopped at generation 2 and resumed on another layout, equal; sigma stays the recipe's 0.04 (its
@@ -358,6 +361,7 @@ def test_a_random_start_draws_the_hidden_weights_only_and_from_the_run_seed_alon
     assert np.count_nonzero(drawn) == 16 * 75 + 75 * 15 and not drawn[16 * 75:16 * 75 + 75].any()
 
 
+@pytest.mark.slow
 def test_a_random_start_keeps_one_history_for_every_layout_and_across_a_resume(tmp_path):
     """--hidden 4 --init_gain 1 over real MPI ranks: straight, and stopped at generation 2 then resumed on another
     layout under mpiexec, equal; started at zero, the same network plays another history; another run seed draws
@@ -382,6 +386,7 @@ def test_a_random_start_keeps_one_history_for_every_layout_and_across_a_resume(t
     assert not np.array_equal(this_seed, other_seed)
 
 
+@pytest.mark.slow
 def test_steps_budget_stops_the_run_and_a_resume_counts_the_steps_it_has(tmp_path):
     first = run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--steps", "1500"], tmp_path)
     assert "training steps taken (--steps 1500)" in first.stdout
@@ -426,6 +431,7 @@ def test_files_carry_the_network_and_normalisation_and_model_py_replays_them(tmp
         assert len(refused.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_time_input_flag_names_the_network_in_files_and_model_py_rebuilds_it(tmp_path):
     arguments = ["cartpole_swingup", "-n", "1", "-t", "4", "--generations", "2", "--time_input", "1",
                  "--eval_steps", "1", "--eval_episodes", "2"]
@@ -443,6 +449,7 @@ def test_time_input_flag_names_the_network_in_files_and_model_py_rebuilds_it(tmp
     assert len(refused.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_hidden_flag_names_the_network_in_files_and_model_py_rebuilds_it(tmp_path):
     arguments = ["cartpole_swingup", "-n", "1", "-t", "4", "--generations", "2", "--hidden", "8,4",
                  "--activation", "relu", "--eval_steps", "1", "--eval_episodes", "2"]

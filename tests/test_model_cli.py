@@ -105,6 +105,7 @@ def test_estool_shaped_file_replays_and_matches_simulate(swingup_file):
     assert lines[0] == f"episode 0: reward {rewards[0]:.4f} steps {steps[0]}"
 
 
+@pytest.mark.slow
 def test_our_shape_with_several_episodes_prints_statistics(tmp_path):
     path = write_json(tmp_path / "ours.json", {"params": random_params("bullet_racecar", stdev=0.1),
                                                "score": -100.0, "game": "bullet_racecar"})
@@ -160,6 +161,7 @@ def test_record_mp4_of_bullet_ant(tmp_path):
     assert frames.std() > 1.0
 
 
+@pytest.mark.slow
 def test_record_mp4(swingup_file, tmp_path):
     out = tmp_path / "swingup.mp4"
     result = run_cli("cartpole_swingup", swingup_file, "--record", out, "--max_steps", "20")

@@ -28,6 +28,7 @@ def wait_for_line(process, start):
     raise AssertionError("no line starting %r; stderr: %s" % (start, process.stderr.read()))
 
 
+@pytest.mark.slow
 def test_of_two_simultaneous_starts_one_runs_and_the_other_names_the_holder(tmp_path):
     for attempt in range(4):
         processes = [popen_train(QUICK + ["--generations", "3", "--fresh"], tmp_path) for _ in range(2)]
@@ -57,6 +58,7 @@ def saved_run(tmp_path_factory):
     return log_dir, run_files.read_checkpoint(str(log_dir / (NAME + ".ckpt")))
 
 
+@pytest.mark.slow
 def test_the_launcher_counts_the_generations_of_the_mean_file_it_names(tmp_path, saved_run):
     """The launcher's message after a failure names NAME.json and the generation in it: the checkpoint's count when
     both are whole, and the file's own when a kill fell between the checkpoint and it (one generation behind)."""
@@ -73,6 +75,7 @@ def test_the_launcher_counts_the_generations_of_the_mean_file_it_names(tmp_path,
     assert training.launcher.generations_in_mean_file(str(tmp_path / "missing.json")) is None
 
 
+@pytest.mark.slow
 def test_fresh_keeps_the_old_run_aside_until_the_new_one_has_a_generation(tmp_path):
     slow = QUICK + ["-e", "100"]  # a generation of a few seconds
     slow_name = "cartpole_swingup.cma.100.8"
@@ -115,6 +118,7 @@ def rank_zero_pid(log_dir):
     raise AssertionError("no rank 0 found")
 
 
+@pytest.mark.slow
 def test_a_stopped_master_is_not_taken_for_a_silent_worker(tmp_path):
     process = popen_train(QUICK + ["--job_timeout", "3", "--generations", "400"], tmp_path)
     wait_for_line(process, "gen    1")
@@ -129,6 +133,7 @@ def test_a_stopped_master_is_not_taken_for_a_silent_worker(tmp_path):
     assert "the master was not running for" in stderr and "returned nothing" not in stderr
 
 
+@pytest.mark.slow
 def test_a_worker_waiting_for_its_resync_ends_when_the_master_goes_silent(tmp_path):
     # The one worker's replica drifts, so its first job finds a digest it cannot match: it waits 3 s, asks for
     # the master's state and waits for it. The master is stopped before the request comes.
@@ -161,6 +166,7 @@ def can_mount_tmpfs(directory):
     return None if status.returncode == 0 else "cannot mount a tmpfs here: " + status.stderr.strip()
 
 
+@pytest.mark.slow
 def test_a_full_disk_ends_the_run_in_one_line_and_resume_continues_once_there_is_room(tmp_path):
     log_dir = tmp_path / "small"
     log_dir.mkdir()

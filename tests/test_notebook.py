@@ -75,6 +75,7 @@ def test_committed_notebook_has_no_outputs():
             assert cell.outputs == [] and cell.execution_count is None, cell.source
 
 
+@pytest.mark.slow
 def test_cli_writes_the_figure(workspace, tmp_path):
     output = tmp_path / "p.png"
     completed = run_cli([str(workspace / "log"), "-o", str(output)], cwd=tmp_path)
@@ -137,6 +138,7 @@ def test_summary_matches_the_run_files(workspace):
     assert figures["wall_time_min"] == pytest.approx(run.history["elapsed_s"][-1] / 60)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay_s", [0.3, 0.7, 1.1, 1.5, 1.9])
 def test_cli_stopped_at_any_moment_ends_in_one_line_and_leaves_no_partial_image(delay_s, tmp_path):
     """SIGINT while importing, reading, drawing or writing: status 130 and one line, or the whole image.

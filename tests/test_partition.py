@@ -163,6 +163,7 @@ def kill_a_worker_after_generation_2(log_dir, arguments, wait_s):
         run.stop()
 
 
+@pytest.mark.slow
 def test_a_killed_worker_is_named_with_what_is_saved_and_what_continues(tmp_path):
     """kill -9 of a worker: mpiexec ends the job at once, and the launcher's one line says which rank on which
     host died, which generation is saved where, and the command that continues; no rank or watcher is left."""
@@ -214,6 +215,7 @@ def test_the_rank_named_is_the_one_whose_watcher_saw_it_go_first():
     assert outcome.died().startswith("rank 2 on host h2 died")
 
 
+@pytest.mark.slow
 def test_restarts_continue_a_run_whose_worker_died_and_it_is_the_uninterrupted_run(tmp_path):
     plain, restarted = tmp_path / "plain", tmp_path / "restarted"
     completed = subprocess.run(train_args(plain, "-n", "2", "-t", "2", "--generations", "30"), cwd=ROOT,
@@ -231,6 +233,7 @@ def test_restarts_continue_a_run_whose_worker_died_and_it_is_the_uninterrupted_r
     assert load(restarted, name, ".json")["params"] == load(plain, name, ".json")["params"]
 
 
+@pytest.mark.slow
 def test_a_slow_environment_is_not_ended_by_the_silence_bound(tmp_path):
     """Steps of 0.25 s, episodes of 2 to 24 steps (up to 6 s), --silence_timeout 3: every worker steps (and says
     so) or waits for the master, who is waiting for the others; nobody is silent, nothing ends the run."""
@@ -279,6 +282,7 @@ def wait_until_the_hosts_are_idle(cluster, within_s):
     return running_on_hosts(cluster)
 
 
+@pytest.mark.slow
 def test_a_host_cut_off_ends_the_run_within_the_silence_timeout_naming_it(cluster, tmp_path):
     silence_s = 8
     run = on_the_cluster(cluster, tmp_path, "--silence_timeout", silence_s)
@@ -301,6 +305,7 @@ def test_a_host_cut_off_ends_the_run_within_the_silence_timeout_naming_it(cluste
     assert not left, "left running on the hosts after the run: %s" % left
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_a_partition_never_crashes_the_master(cluster, tmp_path):
     """Ctrl-C (SIGINT to the launcher) with h3 cut off: the master saves and ends the run, 3 times out of 3,
     without a segfault, and nothing is left running once h3 is back. The TCP keepalive UCX asks for is made

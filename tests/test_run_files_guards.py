@@ -85,6 +85,7 @@ def plant_journal(journal, case, tmp_path):
     return "holds 0 generation and 0 evaluation rows"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["fifo", "/dev/zero", "directory", "over the limit", "deep nesting"])
 def test_a_journal_that_is_no_sane_file_is_refused_in_one_line_by_resume_and_plot_progress(case, saved_run,
                                                                                         tmp_path):
@@ -104,6 +105,7 @@ def test_a_journal_that_is_no_sane_file_is_refused_in_one_line_by_resume_and_plo
 # ---- 2. rows are appended through one descriptor, never through a link put at the path
 
 
+@pytest.mark.slow
 def test_a_link_put_at_the_journal_during_a_run_is_never_written_through(saved_run, tmp_path):
     log_dir = tmp_path / "log"
     target = outside_file(tmp_path, "")
@@ -160,6 +162,7 @@ def test_a_lock_path_that_is_not_a_plain_file_is_refused_and_what_it_points_to_u
 # ---- 4. a run name never ends like another run's file
 
 
+@pytest.mark.slow
 def test_run_names_ending_like_a_run_file_are_refused_and_leave_the_run_alone(tmp_path):
     endings = training.checks.reserved_run_name_endings()
     checkpoint_ending = "." + run_files.SUFFIXES["checkpoint"].split(".")[1]  # whatever the checkpoint is called
@@ -205,6 +208,7 @@ def test_fresh_refuses_an_aside_path_that_is_not_a_directory_and_moves_nothing(c
     assert run_files_in(log_dir) == before
 
 
+@pytest.mark.slow
 def test_fresh_stopped_before_its_first_generation_puts_the_old_journal_back(tmp_path):
     slow = SMALL + ["-e", "100"]  # a generation of a few seconds
     slow_name = "cartpole_swingup.pepg.100.4"
@@ -238,6 +242,7 @@ def assert_short_refusal(completed, *fragments):
     assert len(completed.stderr) < FEW_KB, len(completed.stderr)
 
 
+@pytest.mark.slow
 def test_huge_command_line_values_are_refused_in_a_short_line(tmp_path):
     huge = "9" * 100_000  # an argument may be 128 kB
     log_dir = tmp_path / "log"
@@ -295,6 +300,7 @@ def truncated_tables(saved_dir, log_dir):
             [row["evaluation"]["eval_score"] for row in rows if "evaluation" in row])
 
 
+@pytest.mark.slow
 def test_plot_progress_takes_the_rows_a_lagging_hist_json_lacks_from_the_journal(saved_run, tmp_path):
     import plot_progress
 
@@ -315,6 +321,7 @@ def test_plot_progress_takes_the_rows_a_lagging_hist_json_lacks_from_the_journal
                    NAME + ".rows.jsonl", "not a number")
 
 
+@pytest.mark.slow
 def test_the_notebook_shows_every_generation_the_journal_holds(saved_run, tmp_path, monkeypatch):
     nbclient = pytest.importorskip("nbclient")
     nbformat = pytest.importorskip("nbformat")

@@ -39,6 +39,7 @@ def wait_for_line(process, start, deadline_s=120):
     raise AssertionError("no line starting %r; stderr: %s" % (start, process.stderr.read()))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_a_stop_during_the_evaluation_at_the_stop_of_a_slow_env_is_answered_at_once(tmp_path, signum):
     process = start_train(STOP_EVALUATION, tmp_path, preexec_fn=default_stop_signals)
@@ -98,6 +99,7 @@ def assert_one_error_line(completed_stderr, *fragments):
         assert fragment in lines[0], lines[0]
 
 
+@pytest.mark.slow
 def test_a_worker_that_failed_ends_the_run_in_one_line_on_stderr(tmp_path):
     completed = run_train(["tests.broken_env:BrokenAfterSteps-v0", "-n", "2", "-t", "4", "--generations", "5"],
                           tmp_path, expect_status=1, timeout=60)
@@ -108,6 +110,7 @@ def test_a_worker_that_failed_ends_the_run_in_one_line_on_stderr(tmp_path):
     assert "MPI_Abort" not in completed.stdout + completed.stderr
 
 
+@pytest.mark.slow
 def test_a_silent_worker_ends_the_run_in_one_line_on_stderr(tmp_path):
     completed = run_train(["tests.broken_env:HangsInStep-v0", "-n", "2", "-t", "4", "--generations", "5",
                            "--job_timeout", "2"], tmp_path, expect_status=1, timeout=60)
@@ -115,6 +118,7 @@ def test_a_silent_worker_ends_the_run_in_one_line_on_stderr(tmp_path):
     assert "MPI_Abort" not in completed.stdout
 
 
+@pytest.mark.slow
 def test_a_killed_worker_ends_the_run_in_one_line_and_none_of_mpiexecs_block(tmp_path):
     process = start_train(["cartpole_swingup", "-n", "2", "-t", "4", "--generations", "100000"], tmp_path)
     wait_for_line(process, "gen    2")
@@ -202,6 +206,7 @@ PROGRESS = [MEDIUM, "-n", "2", "-t", "4", "--train_max_steps", "10", "--generati
             "--eval_episodes", "8"]
 
 
+@pytest.mark.slow
 def test_an_evaluation_shows_its_progress_in_a_line_every_few_seconds_in_a_log(tmp_path):
     completed = run_train(PROGRESS, tmp_path, timeout=120)
     progress = [line for line in completed.stdout.splitlines() if line.startswith("evaluating: ")]
@@ -211,6 +216,7 @@ def test_an_evaluation_shows_its_progress_in_a_line_every_few_seconds_in_a_log(t
     assert completed.stderr == "", completed.stderr
 
 
+@pytest.mark.slow
 def test_an_evaluation_redraws_one_progress_line_on_a_terminal(tmp_path):
     controller, terminal = pty.openpty()
     process = subprocess.Popen(train_command(PROGRESS, tmp_path), cwd=ROOT, stdout=terminal, stderr=subprocess.PIPE,

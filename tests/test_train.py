@@ -20,6 +20,7 @@ GAME = "cartpole_swingup"
 QUICK = ["-e", "1", "--eval_steps", "2", "--eval_episodes", "2", "--sigma_init", "0.5"]
 
 
+@pytest.mark.slow
 def test_short_run_writes_all_four_files(tmp_path):
     completed = run_train([GAME, "-o", "cma", "-n", "2", "-t", "4", "--generations", "4"] + QUICK, tmp_path)
     name = "%s.cma.1.8" % GAME
@@ -61,6 +62,7 @@ def test_history_does_not_depend_on_the_layout(tmp_path):
     # changed pybullet episodes until model.make_env settled the physics' contacts on every reset.
     (["bullet_hopper", "-n", "2", "-t", "4", "--generations", "4", "-s", "2", "--eval_steps", "2", "--eval_episodes",
       "2"], "bullet_hopper-h0.pepg.1.8.seed2")])
+@pytest.mark.slow
 def test_candidates_batched_in_messages_give_the_history_of_one_a_message(tmp_path, monkeypatch, arguments, name):
     # Untrained episodes of these games last a few milliseconds, so 2 workers get several candidates a message;
     # observation statistics travel per candidate inside the batch and are summed in candidate order.
@@ -247,6 +249,7 @@ def test_the_generation_digest_sees_one_changed_bit_anywhere():
 
 
 # 1.6: the master's heartbeat comes before the Resync; pepg: its digest reads the noise, not the population
+@pytest.mark.slow
 @pytest.mark.parametrize("optimizer,delay_s", [("cma", "0"), ("cma", "1.6"), ("pepg", "0")])
 def test_a_drifting_replica_is_resynchronised_and_changes_nothing(tmp_path, monkeypatch, optimizer, delay_s):
     arguments = [GAME, "-o", optimizer, "-n", "2", "-t", "4", "--generations", "3", "-s", "5"] + QUICK
@@ -281,6 +284,7 @@ def test_resumed_history_equals_the_uninterrupted_one(tmp_path):
     assert load(tmp_path / "straight", name, ".json")["params"] == load(tmp_path / "resumed", name, ".json")["params"]
 
 
+@pytest.mark.slow
 def test_fresh_leaves_no_file_of_the_old_run(tmp_path):
     common = [GAME, "-n", "2", "-t", "4"] + QUICK
     run_train(common + ["--generations", "4"], tmp_path)  # evaluations at generations 1 and 3
@@ -374,6 +378,7 @@ def test_a_corrupt_checkpoint_is_refused_in_one_line(tmp_path):
     assert "Traceback" not in completed.stderr and len(completed.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_a_failing_environment_ends_the_job_quickly_with_its_seed(tmp_path):
     started = time.monotonic()
     completed = run_train(["tests.broken_env:BrokenAfterSteps-v0", "-n", "2", "-t", "2", "--generations", "50"],
@@ -384,6 +389,7 @@ def test_a_failing_environment_ends_the_job_quickly_with_its_seed(tmp_path):
     assert "BrokenAfterSteps" in completed.stderr
 
 
+@pytest.mark.slow
 def test_a_hung_environment_ends_the_job_after_the_job_timeout(tmp_path):
     started = time.monotonic()
     completed = run_train(["tests.broken_env:HangsInStep-v0", "-n", "2", "-t", "2", "--generations", "50",
@@ -395,6 +401,7 @@ def test_a_hung_environment_ends_the_job_after_the_job_timeout(tmp_path):
     assert "Traceback" not in completed.stderr
 
 
+@pytest.mark.slow
 def test_a_worker_failing_early_in_a_generation_keeps_the_one_before(tmp_path):
     game = "tests.broken_env:FailsInTheSecondGeneration-v0"
     completed = run_train([game, "-n", "1", "-t", "4", "--generations", "5"] + QUICK, tmp_path,
@@ -408,6 +415,7 @@ def test_a_worker_failing_early_in_a_generation_keeps_the_one_before(tmp_path):
     assert not [entry for entry in os.listdir(tmp_path) if entry.startswith(".tmp-")]
 
 
+@pytest.mark.slow
 def test_a_stop_signal_ends_a_run_whose_worker_hangs(tmp_path):
     process = start_train(["tests.broken_env:HangsInStep-v0", "-n", "2", "-t", "2"], tmp_path)
     time.sleep(4)  # started, and both workers stuck in their first episode
@@ -419,6 +427,7 @@ def test_a_stop_signal_ends_a_run_whose_worker_hangs(tmp_path):
     assert "still in an episode" in stderr and "Traceback" not in stderr
 
 
+@pytest.mark.slow
 def test_the_launcher_leaves_stdin_to_the_caller(tmp_path):
     lines = tmp_path / "lines.txt"
     lines.write_text("a\nb\nc\n")
@@ -444,6 +453,7 @@ def processes_mentioning(text):
 
 # Not sooner than 0.3 s: in the first 30-80 ms (measured here) Python itself starts, before train.py's first line,
 # and a Ctrl-C there ends it with Python's own traceback.
+@pytest.mark.slow
 @pytest.mark.parametrize("delay_s", [0.3, 0.7, 1.1])
 def test_ctrl_c_while_starting_ends_every_rank(tmp_path, delay_s):
     # Wherever start-up the signal lands (the launcher's imports and checks, mpiexec starting the ranks, their
@@ -509,6 +519,7 @@ def rank_process(launcher_pid, rank):
     raise AssertionError("rank %d not found below pid %d" % (rank, launcher_pid))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("normalising", [[], ["--obs_norm"]], ids=["raw", "obs_norm"])
 def test_candidates_with_non_finite_rewards_rank_last_and_the_run_goes_on(tmp_path, normalising):
     # With --obs_norm, a NaN candidate's observations are left out of the statistics its batch carries.
@@ -521,6 +532,7 @@ def test_candidates_with_non_finite_rewards_rank_last_and_the_run_goes_on(tmp_pa
     assert all(isinstance(row[history["columns"].index("fitness_mean")], float) for row in history["rows"])
 
 
+@pytest.mark.slow
 def test_a_killed_worker_ends_the_job_and_leaves_valid_files(tmp_path, uninterrupted_history):
     process = start_training_and_wait_for_a_generation(tmp_path)
     name = "%s.cma.1.8" % GAME
@@ -556,6 +568,7 @@ def still_running(pids):
     return running
 
 
+@pytest.mark.slow
 def test_a_killed_launcher_takes_every_rank_with_it_and_saves(tmp_path, uninterrupted_history):
     process = start_training_and_wait_for_a_generation(tmp_path)
     ranks = [rank_process(process.pid, rank) for rank in (0, 1, 2)]
@@ -572,6 +585,7 @@ def test_a_killed_launcher_takes_every_rank_with_it_and_saves(tmp_path, uninterr
     assert comparable(load(tmp_path, name, ".hist.json")) == uninterrupted_history
 
 
+@pytest.mark.slow
 def test_sigint_saves_and_stops_cleanly(tmp_path, uninterrupted_history):
     process = start_training_and_wait_for_a_generation(tmp_path)
     name = "%s.cma.1.8" % GAME

@@ -37,6 +37,7 @@ def start_and_wait_for(arguments, log_dir, line_start, launcher=()):
     raise AssertionError("no line starting %r:\n%s%s" % (line_start, "".join(seen), process.stderr.read()))
 
 
+@pytest.mark.slow
 def test_the_card_command_stopped_after_two_generations_leaves_a_best_file_that_replays(tmp_path):
     completed = run_train(CARD_COMMAND + ["--generations", "2", "--eval_episodes", "4"], tmp_path, (MPIEXEC,),
                           timeout=300)
@@ -50,6 +51,7 @@ def test_the_card_command_stopped_after_two_generations_leaves_a_best_file_that_
     assert "episode 1: reward" in replay("bullet_racecar", tmp_path / (RACECAR_RUN + ".best.json"))
 
 
+@pytest.mark.slow
 def test_the_card_command_stopped_by_sigint_leaves_a_best_file_and_resumes_as_if_not_stopped(tmp_path):
     process, _ = start_and_wait_for(CARD_COMMAND + ["--eval_episodes", "4"], tmp_path, "gen    0")
     process.send_signal(signal.SIGINT)
@@ -69,6 +71,7 @@ def test_the_card_command_stopped_by_sigint_leaves_a_best_file_and_resumes_as_if
     assert load(tmp_path, RACECAR_RUN, ".json")["params"] == load(straight, RACECAR_RUN, ".json")["params"]
 
 
+@pytest.mark.slow
 def test_a_second_sigint_skips_the_evaluation_at_the_stop(tmp_path):
     process, _ = start_and_wait_for(SWINGUP + ["--eval_episodes", "100000"], tmp_path, "gen    0")
     process.send_signal(signal.SIGINT)
@@ -98,6 +101,7 @@ def tensorboard_scalars(directory):
             for tag in accumulator.Tags()["scalars"]}
 
 
+@pytest.mark.slow
 def test_loggers_write_a_csv_equal_to_the_history_and_tensorboard_events_its_reader_reads(tmp_path):
     arguments = SWINGUP + ["--eval_steps", "2", "--eval_episodes", "2", "--logger", "csv,tensorboard"]
     run_train(arguments + ["--generations", "2"], tmp_path)
@@ -117,6 +121,7 @@ def test_loggers_write_a_csv_equal_to_the_history_and_tensorboard_events_its_rea
     assert [value for _, value in scalars["eval/eval_score"]] == pytest.approx([row["eval_score"] for row in evaluations])
 
 
+@pytest.mark.slow
 def test_seeds_share_a_log_dir_and_eval_steps_0_evaluates_only_at_the_stop(tmp_path):
     for seed in ("0", "1", "2"):
         run_train(SWINGUP + ["--generations", "2", "--eval_steps", "0", "--eval_episodes", "2", "-s", seed], tmp_path)
