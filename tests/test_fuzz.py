@@ -16,7 +16,6 @@ starting an MPI run.
 FIFO and /dev/zero cases run as real processes (`python model.py ...`) below.
 """
 
-import pytest
 import json
 import os
 import random
