@@ -4,11 +4,12 @@ Their figures are checked only where a figure does not depend on the machine's s
 bytes a worker receives); timings are only checked for being there.
 """
 
-import pytest
 import os
 import re
 import subprocess
 import sys
+
+import pytest
 
 import es
 from conftest import ROOT
