@@ -282,6 +282,7 @@ def test_twenty_kills_at_any_moment_and_mid_save_leave_every_file_whole_and_the_
         assert process.returncode == -signal.SIGKILL, process.stderr.read()
         wait_for_the_lock(log_dir, name)
         assert_every_file_whole(log_dir, name)
+    print("%d of the 10 kills aimed at a save landed inside it" % mid_save)  # shown by pytest -rP
     assert mid_save >= 5  # of the 10 kills aimed at a save, these left its temporary file: they landed inside it
     saved = run_files.read_checkpoint(str(log_dir / (name + ".ckpt")))["rows"]["history"]
     assert saved >= 10  # generations the kills let the run complete
