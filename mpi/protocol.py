@@ -309,4 +309,6 @@ def print_ranks_per_host(comm):
     hosts = {index: bytes(row).rstrip(b"\0").decode(errors="replace") for index, row in enumerate(names)}
     counts = collections.Counter(hosts.values())
     print("ranks per host: %s" % ", ".join("%s %d" % item for item in counts.items()), flush=True)
+    print("MPI: %s" % (mpi.rank.named_library(MPI.Get_library_version(), mpi.rank.LIBRARY_NAMES) or "unknown"),
+          flush=True)
     return hosts

@@ -3,6 +3,7 @@ start, and keeping freed memory for the next generation."""
 
 import atexit
 import ctypes
+import dataclasses
 import os
 import re
 import shlex
@@ -183,6 +184,40 @@ def start_mpi():
         os.environ.setdefault("MPIR_CVAR_CH4_NETMOD", "ofi")
     from mpi4py import MPI
     return MPI
+
+
+@dataclasses.dataclass(frozen=True)
+class MpiLibrary:
+    """Which MPI a library or a launcher belongs to: `family` ("MPICH", "Open MPI", "Intel MPI") and version."""
+    family: str
+    version: str = ""
+
+    def __str__(self):
+        return ("%s %s" % (self.family, self.version)).strip()
+
+
+# How each MPI names itself in MPI_Get_library_version's text.
+LIBRARY_NAMES = ((re.compile(r"Open MPI v([0-9][^\s,]*)"), "Open MPI"),
+                  (re.compile(r"MPICH Version:\s*([0-9]\S*)"), "MPICH"),
+                  (re.compile(r"Intel\(R\) MPI Library ([0-9][^\s,]*)"), "Intel MPI"))
+def named_library(text, names):
+    """The MpiLibrary the first of `names` ((pattern, family) pairs) finds in `text`; None if none does."""
+    for pattern, family in names:
+        found = pattern.search(text)
+        if found:
+            return MpiLibrary(family, found.group(1))
+    return None
+
+
+def mpi_library():
+    """The MPI library mpi4py loads in this process, read without starting MPI (MPI_Get_library_version may be
+    called before MPI_Init); None if it says nothing this knows."""
+    import mpi4py
+
+    mpi4py.rc.initialize = mpi4py.rc.finalize = False  # the launcher never starts MPI itself
+    from mpi4py import MPI
+
+    return named_library(MPI.Get_library_version(), LIBRARY_NAMES)
 
 
 # glibc's mallopt parameters (malloc.h) and the largest mmap threshold it accepts on 64-bit.
