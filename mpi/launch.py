@@ -293,7 +293,7 @@ class LaunchOutcome:
     interrupted: bool = False
     gone: list = dataclasses.field(default_factory=list)  # (rank, host, pid, seen at or None) watchers reported
     errors: list = dataclasses.field(default_factory=list)  # the ranks' own `error: ` lines
-    hydra_exit: str = ""  # Hydra's "EXIT STRING" or "EXIT CODE" of its BAD TERMINATION block
+    hydra_exit: str = ""  # how the MPI says the rank ended: Hydra's EXIT STRING or CODE, Open MPI's "exited on signal"
     error_first: bool = False  # a rank's `error: ` line came before any watcher's: the job ended on purpose
     left_over: int = 0  # processes of the job still running after mpiexec ended, which the launcher ended
     stop_said: bool = False  # a rank printed a `stopped: ` line (the master, or rank 0 while starting)
@@ -316,11 +316,13 @@ class LaunchOutcome:
 
 
 _HYDRA_EXIT = re.compile(r"(?:YOUR APPLICATION TERMINATED WITH THE EXIT STRING: (?P<string>.+)|=\s+EXIT CODE: (?P<code>-?[0-9]+))")
+# Open MPI's account of a rank that a signal ended: `... exited on signal 9 (Killed).`
+_OPEN_MPI_SIGNAL_EXIT = re.compile(r"exited on signal (?P<signal>[0-9]+) \((?P<name>[^)]+)\)")
 # The MPI library's own account of a job that ends, once a rank has said why in one line: MPICH's `Abort(1) on node 0
 # (rank 0 ...): application called MPI_Abort(...)`, Hydra's `[proxy:0:0@host] ...` and EXIT STRING lines, Open MPI's
 # `[host:pid] ...` and `prterun has exited due to ...` lines; and blank lines, which only frame them then.
 _MPI_ENDING_LINE = re.compile(
-    r"\s*$|\s*(?:Abort\(-?[0-9]+\) on node |\[[^\]\s]+[:@][^\]\s]+\] |(?:prterun|mpirun|mpiexec|orterun)\b.*\b(?:has "
+    r"[\s\x00]*$|\s*(?:Abort\(-?[0-9]+\) on node |\[[^\]\s]+[:@][^\]\s]+\] |(?:prterun|mpirun|mpiexec|orterun)\b.*\b(?:has "
     r"exited|noticed)|YOUR APPLICATION TERMINATED WITH|This typically refers to a problem with your application|Please "
     r"see the FAQ page)|.*\bMPI_(?:ABORT|Abort)\b")
 
@@ -457,10 +459,13 @@ class _StopForwarder:
     rank now" and passes SIGUSR1 on, so from the second signal on it gets SIGUSR1: the master stops at once,
     but through our code. A second signal before the ranks are ready goes to mpiexec as it is (it then ends
     them all): a rank that never gets ready cannot hold the job up. The handler may run inside start() or
-    rank_ready() on the main thread, hence the re-entrant lock, and a signal is counted sent before it is sent."""
+    rank_ready() on the main thread, hence the re-entrant lock, and a signal is counted sent before it is sent.
+    Open MPI's mpiexec ends every rank on the first SIGINT or SIGTERM but passes SIGUSR1 on: it gets SIGUSR1 from
+    the first signal on (`forwards_only_sigusr1`)."""
 
-    def __init__(self, num_ranks):
+    def __init__(self, num_ranks, forwards_only_sigusr1=False):
         self.num_ranks = num_ranks
+        self.forwards_only_sigusr1 = forwards_only_sigusr1
         self.lock = threading.RLock()
         self.child = None
         self.ranks_ready = set()  # a rank may say it twice (train.py runs as __main__, then is imported as train)
@@ -491,7 +496,7 @@ class _StopForwarder:
         everyone_ready = len(self.ranks_ready) >= self.num_ranks
         while self.sent < len(self.received) and (everyone_ready or len(self.received) >= 2):
             signum = self.received[self.sent]
-            if everyone_ready and self.sent:
+            if everyone_ready and (self.sent or self.forwards_only_sigusr1):
                 signum = LATER_STOP_SIGNAL
             self.sent += 1
             self.child.send_signal(signum)
@@ -517,7 +522,7 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
     _set_child_subreaper()
     children_before = set(_own_children())
 
-    stops = _StopForwarder(num_ranks)
+    stops = _StopForwarder(num_ranks, forwards_only_sigusr1=library is not None and library.family == "Open MPI")
     lock = threading.Lock()
 
     def on_line(line):
@@ -548,6 +553,9 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
                                       if by_signal else text)
             elif hydra and not outcome.hydra_exit:
                 outcome.hydra_exit = "exit code %s" % hydra.group("code")
+            signalled = _OPEN_MPI_SIGNAL_EXIT.search(line)
+            if signalled and not outcome.hydra_exit:
+                outcome.hydra_exit = "%s, signal %s" % (signalled.group("name").lower(), signalled.group("signal"))
         return False
 
     # Installed before mpiexec starts: a stop signal from here on is held until the ranks take it, never lost.

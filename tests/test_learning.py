@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import MPIEXEC, ROOT, comparable, load, run_train
+from conftest import MPIRUN, ROOT, comparable, load, run_train
 
 import config
 import es
@@ -294,7 +294,7 @@ def test_a_pybullet_episode_does_not_depend_on_the_episode_its_env_played_before
 
 @pytest.mark.slow
 def test_normalised_history_does_not_depend_on_the_layout(tmp_path):
-    layouts = [(["-n", "1", "-t", "8"], ()), (["-n", "2", "-t", "4"], ()), (["-n", "4", "-t", "2"], (MPIEXEC, "-n", "3"))]
+    layouts = [(["-n", "1", "-t", "8"], ()), (["-n", "2", "-t", "4"], ()), (["-n", "4", "-t", "2"], MPIRUN + ("-n", "3"))]
     histories, normalizations = [], []
     for index, (layout, launcher) in enumerate(layouts):
         run_train(HOPPER_QUICK + ["--generations", "4", "-s", "2"] + layout, tmp_path / str(index), launcher)
@@ -328,7 +328,7 @@ def test_top_directions_and_a_fixed_sigma_keep_one_history_for_every_layout_and_
     top = HOPPER_QUICK + ["--top_directions", "0.5", "--sigma_alpha", "0"]
     run_train(top + ["-n", "2", "-t", "4", "--generations", "4"], tmp_path / "straight")
     run_train(top + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
-    run_train(top + ["-n", "4", "-t", "2", "--generations", "4", "--resume"], tmp_path / "resumed", (MPIEXEC, "-n", "3"))
+    run_train(top + ["-n", "4", "-t", "2", "--generations", "4", "--resume"], tmp_path / "resumed", MPIRUN + ("-n", "3"))
     run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--generations", "4"], tmp_path / "every_pair")
     straight = hopper_history(tmp_path / "straight")
     assert straight == hopper_history(tmp_path / "resumed") and len(straight) == 4
@@ -370,7 +370,7 @@ def test_a_random_start_keeps_one_history_for_every_layout_and_across_a_resume(t
     name = "bullet_hopper-h4.pepg.1.8"
     run_train(hidden + ["-n", "2", "-t", "4", "--generations", "3"], tmp_path / "straight")
     run_train(hidden + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
-    run_train(hidden + ["-n", "4", "-t", "2", "--generations", "3", "--resume"], tmp_path / "resumed", (MPIEXEC, "-n", "3"))
+    run_train(hidden + ["-n", "4", "-t", "2", "--generations", "3", "--resume"], tmp_path / "resumed", MPIRUN + ("-n", "3"))
     run_train(HOPPER_QUICK + ["--hidden", "4", "-n", "2", "-t", "4", "--generations", "3"], tmp_path / "zero")
     straight = hopper_history(tmp_path / "straight", name)
     assert straight == hopper_history(tmp_path / "resumed", name) and len(straight) == 3

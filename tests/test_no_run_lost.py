@@ -8,7 +8,7 @@ import time
 import pytest
 
 import run_files
-from conftest import ROOT, assert_one_line_usage_error, comparable, load, run_train, train_command
+from conftest import ROOT, assert_one_line_usage_error, comparable, load, rank_says, run_train, train_command
 import training.launcher
 
 GAME = "cartpole_swingup"
@@ -113,7 +113,7 @@ def rank_zero_pid(log_dir):
                 command = stream.read()
         except OSError:
             continue
-        if b"PMI_RANK=0" in environment and str(log_dir).encode() in command:
+        if rank_says(environment, 0) and str(log_dir).encode() in command:
             return int(entry)
     raise AssertionError("no rank 0 found")
 

@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-from conftest import NETNS_HOSTS, ROOT, comparable, load, namespace_cluster, script_command
+from conftest import NETNS_HOSTS, ROOT, comparable, load, namespace_cluster, rank_says, script_command
 import mpi.launch
 import mpi.rank
 
@@ -110,13 +110,13 @@ def processes_mentioning(text):
 
 
 def rank_pid(log_dir, rank, timeout=30):
-    """The pid of MPI rank `rank` of the run writing in `log_dir` (its environment says PMI_RANK)."""
+    """The pid of MPI rank `rank` of the run writing in `log_dir` (its environment says its rank)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         for pid in processes_mentioning("--log_dir %s" % log_dir):
             try:
                 with open("/proc/%d/environ" % pid, "rb") as stream:
-                    if b"PMI_RANK=%d" % rank in stream.read().split(b"\0"):
+                    if rank_says(stream.read().split(b"\0"), rank):
                         return pid
             except OSError:
                 continue

@@ -18,8 +18,8 @@ import pytest
 
 import run_files
 import mpi.launch
-from conftest import (ROOT, assert_one_line_usage_error, default_stop_signals, load, run_train, start_train,
-                      train_command)
+from conftest import (ROOT, assert_one_line_usage_error, default_stop_signals, load, rank_says, run_train,
+                      start_train, train_command)
 
 LONG = "tests.broken_env:LongEpisodes-v0"
 LONG_NAME = "tests.broken_env_LongEpisodes-v0.cma.1.8"
@@ -86,7 +86,7 @@ def rank_pid(log_dir, rank):
                 command = stream.read()
         except OSError:
             continue
-        if b"PMI_RANK=%d" % rank in environment and str(log_dir).encode() in command:
+        if rank_says(environment, rank) and str(log_dir).encode() in command:
             return int(entry)
     raise AssertionError("no rank %d found" % rank)
 

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from conftest import MPIEXEC, ROOT, comparable, load, run_train, start_train, train_command
+from conftest import MPIRUN, MPIRUN_ONE_RANK, ROOT, comparable, load, rank_says, run_train, start_train, train_command
 import mpi.protocol
 import mpi.rank
 import training.dispatcher
@@ -44,8 +44,8 @@ def test_short_run_writes_all_four_files(tmp_path):
 def test_history_does_not_depend_on_the_layout(tmp_path):
     histories = []
     layouts = [(["-n", "1", "-t", "8"], ()), (["-n", "2", "-t", "4"], ()),
-               (["-n", "4", "-t", "2"], (MPIEXEC, "-n", "3")),  # 2 workers given, 4 asked for
-               (["-n", "2", "-t", "4"], (MPIEXEC,))]  # `mpirun python train.py`: one rank, which launches
+               (["-n", "4", "-t", "2"], MPIRUN + ("-n", "3")),  # 2 workers given, 4 asked for
+               (["-n", "2", "-t", "4"], MPIRUN_ONE_RANK)]  # `mpirun python train.py`: one rank, which launches
 
     for index, (layout, launcher) in enumerate(layouts):
         log_dir = tmp_path / str(index)
@@ -514,7 +514,7 @@ def rank_process(launcher_pid, rank):
                 environment = stream.read().split(b"\0")
         except OSError:
             continue
-        if b"PMI_RANK=%d" % rank in environment:
+        if rank_says(environment, rank):
             return pid
     raise AssertionError("rank %d not found below pid %d" % (rank, launcher_pid))
 

@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-from conftest import MPIEXEC, ROOT, comparable, load, run_script, run_train, train_command
+from conftest import MPIRUN_ONE_RANK, ROOT, comparable, load, run_script, run_train, train_command
 
 CARD_COMMAND = ["bullet_racecar", "-o", "cma", "-n", "8", "-t", "4"]  # the design card's, under `mpirun`
 RACECAR_RUN = "bullet_racecar.cma.1.32"
@@ -39,7 +39,7 @@ def start_and_wait_for(arguments, log_dir, line_start, launcher=()):
 
 @pytest.mark.slow
 def test_the_card_command_stopped_after_two_generations_leaves_a_best_file_that_replays(tmp_path):
-    completed = run_train(CARD_COMMAND + ["--generations", "2", "--eval_episodes", "4"], tmp_path, (MPIEXEC,),
+    completed = run_train(CARD_COMMAND + ["--generations", "2", "--eval_episodes", "4"], tmp_path, MPIRUN_ONE_RANK,
                           timeout=300)
     assert "evaluated the mean once more at the stop" in completed.stdout
     best = load(tmp_path, RACECAR_RUN, ".best.json")
