@@ -272,11 +272,14 @@ def test_twenty_kills_at_any_moment_and_mid_save_leave_every_file_whole_and_the_
     for kill in range(20):  # a run with no end of its own, killed 20 times
         resume = ["--resume"] if (log_dir / (name + ".ckpt")).exists() else []
         process = start_detached(common + ["--generations", "1000000"] + resume, log_dir)
-        if kill % 2:  # at a random moment
-            deadline = time.monotonic() + random_state.uniform(0.5, 4.0)
-            kill_when(process, lambda: time.monotonic() > deadline)
+        # Once this start has saved a generation of its own (its second new row: the first one's save is done),
+        # however slow the machine, so that every start takes the run further.
+        progressed = after_progress(log_dir, name, generation_rows(log_dir, name) + 2)
+        if kill % 2:  # at a random moment after that
+            delay_s = random_state.uniform(0.0, 1.5)
+            kill_when(process, lambda: progressed(delay_s))
         else:  # while the checkpoint is being written: a temporary file of its own is there
-            kill_when(process, lambda: bool(temporary_checkpoints(log_dir, name) - left_over))
+            kill_when(process, lambda: progressed(0.0) and bool(temporary_checkpoints(log_dir, name) - left_over))
             mid_save += bool(temporary_checkpoints(log_dir, name) - left_over)
         left_over = temporary_checkpoints(log_dir, name)  # until the next start removes them
         assert process.returncode == -signal.SIGKILL, process.stderr.read()
@@ -294,6 +297,26 @@ def test_twenty_kills_at_any_moment_and_mid_save_leave_every_file_whole_and_the_
     for suffix in (".json", ".best.json"):
         assert load(log_dir, name, suffix)["params"] == load(tmp_path / "straight", name, suffix)["params"]
     assert not [entry.name for entry in os.scandir(log_dir) if entry.name.startswith(".tmp-")]
+
+
+def generation_rows(log_dir, name):
+    """How many generation rows the run's journal holds."""
+    try:
+        with open(log_dir / (name + ".rows.jsonl"), "rb") as stream:
+            return sum(line.startswith(b'{"generation"') for line in stream)
+    except FileNotFoundError:
+        return 0
+
+
+def after_progress(log_dir, name, rows):
+    """A test `(delay_s) -> bool`: true from `delay_s` after the journal first held `rows` generation rows."""
+    reached_at = []
+
+    def progressed(delay_s):
+        if not reached_at and generation_rows(log_dir, name) >= rows:
+            reached_at.append(time.monotonic())
+        return bool(reached_at) and time.monotonic() - reached_at[0] >= delay_s
+    return progressed
 
 
 def temporary_checkpoints(log_dir, name):
