@@ -11,6 +11,7 @@ data, and --resume continues the run from it, bit for bit as the old file would 
 
 import dataclasses
 import hashlib
+import io
 import os
 import pickle
 import sys
@@ -21,6 +22,19 @@ import training.evolution
 import training.settings
 
 TRUST_FLAG = "--trust-this-file"
+# Where the classes an old checkpoint names live now (train.py was split into training/).
+MOVED = {("train", "Evolution"): ("training.evolution", "Evolution"), ("train", "Settings"): ("training.settings", "Settings")}
+
+
+class _LegacyUnpickler(pickle.Unpickler):
+    """pickle's own unpickler, with the classes that moved out of train.py found where they are now."""
+
+    def find_class(self, module, name):
+        return super().find_class(*MOVED.get((module, name), (module, name)))
+
+
+def _unpickle(data):
+    return _LegacyUnpickler(io.BytesIO(data)).load()
 
 
 def read_legacy(path):
@@ -35,8 +49,8 @@ def read_legacy(path):
     else:
         raise cli.InputFileError("%s is not a checkpoint in train.py's old pickle format" % path)
     try:
-        checkpoint = pickle.loads(payload)
-        evolution = pickle.loads(checkpoint["evolution"])
+        checkpoint = _unpickle(payload)
+        evolution = _unpickle(checkpoint["evolution"])
     except Exception as error:  # noqa: BLE001  (a damaged pickle fails in any way)
         raise cli.InputFileError("%s cannot be read (%s): it is not converted" % (path, type(error).__name__)) from None
     return checkpoint, evolution

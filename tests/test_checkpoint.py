@@ -169,7 +169,11 @@ def test_an_old_checkpoint_converts_only_when_trusted_and_then_resumes_as_the_un
     log_dir, checkpoint, straight = saved_run
     settings = training.settings.settings_from_checkpoint(checkpoint["settings"])
     evolution = training.evolution.Evolution.from_state(settings, training.settings.game_of(settings), checkpoint["evolution"])
-    old = legacy_bytes(dict(checkpoint, evolution=pickle.dumps(evolution)))
+    # As the old train.py pickled it: its Evolution class was train.Evolution (protocol 2 names it in plain text).
+    here, there = b"ctraining.evolution\nEvolution\n", b"ctrain\nEvolution\n"
+    pickled = pickle.dumps(evolution, protocol=2)
+    assert pickled.count(here) == 1
+    old = legacy_bytes(dict(checkpoint, evolution=pickled.replace(here, there)))
     legacy = tmp_path / (NAME + run_files.LEGACY_CHECKPOINT_SUFFIX)
     assert_refused_before_any_rank(resume_with(tmp_path, old, log_dir, legacy.name), "old pickle format")
     convert = [sys.executable, os.path.join(ROOT, "legacy_checkpoint.py"), str(legacy)]
