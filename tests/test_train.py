@@ -262,6 +262,7 @@ def test_a_drifting_replica_is_resynchronised_and_changes_nothing(tmp_path, monk
     assert comparable(load(tmp_path / "plain", name, ".hist.json")) == comparable(load(tmp_path / "drifted", name, ".hist.json"))
 
 
+@pytest.mark.slow
 def test_resumed_history_equals_the_uninterrupted_one(tmp_path):
     common = [GAME, "-o", "cma", "-n", "2", "-t", "4", "-s", "3"] + QUICK
     run_train(common + ["--generations", "5"], tmp_path / "straight")
