@@ -176,11 +176,9 @@ def _journal_rows(path: str) -> dict[str, list[dict]] | None:
     if not os.path.lexists(path):  # not isfile: a FIFO or device there is refused, not skipped
         return None
     try:
-        documents = run_files.read_json_lines(path, JOURNAL_ADVICE)
+        return run_files.read_journal(path, JOURNAL_ADVICE)
     except cli.InputFileError as error:
         raise RunError(str(error)) from None
-    return {kind: [document[kind] for document in documents if isinstance(document.get(kind), dict)]
-            for kind in ("generation", "evaluation")}
 
 
 def _journal_table(path: str, rows: list[dict], columns) -> dict[str, np.ndarray]:

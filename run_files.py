@@ -243,6 +243,14 @@ def read_json_lines(path, advice, limit=JOURNAL_MAX_BYTES):
     return documents
 
 
+def read_journal(path, advice):
+    """{"generation": [...], "evaluation": [...]}: the named rows of a run's journal (NAME.rows.jsonl, whose lines
+    are `{"generation": ROW}` or `{"evaluation": ROW}`), in order, read as read_json_lines reads them."""
+    documents = read_json_lines(path, advice)
+    return {kind: [document[kind] for document in documents if isinstance(document.get(kind), dict)]
+            for kind in ("generation", "evaluation")}
+
+
 def write_json_lines(path, documents):
     write_atomically(path, "".join(json_line(document) + "\n" for document in documents).encode("utf-8"))
 

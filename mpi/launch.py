@@ -108,12 +108,13 @@ def launcher_options(library, hostfile=None):
 
 def read_hostfile(path):
     """The hosts a hostfile names, in order (hostfile_entries' hosts)."""
-    return [host for host, _ in hostfile_entries(path)]
+    return [host for host, _, _ in hostfile_entries(path)]
 
 
 def hostfile_entries(path):
-    """(host, slots or None) of each line of a hostfile, in either MPI's syntax: MPICH's `host` or `host:slots`,
-    Open MPI's `host slots=N` (its other keywords, such as max_slots, are left to it); `#` starts a comment.
+    """(host, slots or None, its syntax) of each line of a hostfile, in either MPI's syntax: MPICH's `host` or
+    `host:slots`, Open MPI's `host slots=N` (its other keywords, such as max_slots, are left to it); `#` starts a
+    comment. The syntax is "MPICH" for `host:slots`, "Open MPI" for words after the host, None for a host alone.
 
     LaunchError, in one line, when it is missing, not a regular file, unreadable, or names no host
     or something that is not a host name, before mpiexec would fail on it less clearly.
@@ -141,7 +142,8 @@ def hostfile_entries(path):
             raise LaunchError("hostfile %s, line %d: %r is not `host` or `host:slots` (or Open MPI's `host slots=N`)"
                               % (path, number, line.strip()[:80]))
         host, _, count = words[0].partition(":")
-        entries.append((host, int(count or (slots[0] if slots else 0)) or None))
+        syntax = "MPICH" if count else "Open MPI" if len(words) > 1 else None
+        entries.append((host, int(count or (slots[0] if slots else 0)) or None, syntax))
     if not entries:
         raise LaunchError("hostfile %s names no host: write one a line, as host or host:slots" % path)
     return entries
@@ -152,17 +154,10 @@ def hostfile_for(library, path):
     (MPICH's `host:N`, Open MPI's `host slots=N`), removed when this process ends."""
     entries = hostfile_entries(path)
     open_mpi = library is not None and library.family == "Open MPI"
-    with open(path, encoding="utf-8") as stream:
-        lines = [line.split("#", 1)[0].split() for line in stream]
-    lines = [words for words in lines if words]
-    if open_mpi:  # Open MPI reads `host` and `host slots=N`, not `host:N`
-        in_its_syntax = all(":" not in words[0] for words in lines)
-    else:  # MPICH reads `host` and `host:N`, one word a line
-        in_its_syntax = all(len(words) == 1 for words in lines)
-    if in_its_syntax:
+    if all(syntax in (None, "Open MPI" if open_mpi else "MPICH") for _, _, syntax in entries):
         return os.path.abspath(path)
     text = "".join("%s%s\n" % (host, "" if slots is None else (" slots=%d" if open_mpi else ":%d") % slots)
-                   for host, slots in entries)
+                   for host, slots, _ in entries)
     handle, copy = tempfile.mkstemp(prefix="train-hostfile-", suffix=".txt")
     with os.fdopen(handle, "w", encoding="utf-8") as stream:
         stream.write(text)

@@ -18,7 +18,7 @@ import time
 import pytest
 
 import run_files
-from conftest import ROOT, assert_one_line_usage_error, comparable, load, run_train, train_command
+from conftest import ROOT, assert_one_line_usage_error, comparable, descendants, load, run_train, train_command
 import training.evolution
 import training.settings
 
@@ -233,21 +233,6 @@ def assert_every_file_whole(log_dir, name):
 def start_detached(arguments, log_dir):
     return subprocess.Popen(train_command(arguments, log_dir), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
-
-
-def descendants(pid):
-    """`pid` and every process below it (mpiexec, its proxy and each rank start sessions of their own)."""
-    children = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            with contextlib.suppress(OSError), open("/proc/%s/stat" % entry) as stream:
-                parent = int(stream.read().rpartition(")")[2].split()[1])
-                children.setdefault(parent, []).append(int(entry))
-    found, waiting = [], [pid]
-    while waiting:
-        found.append(waiting.pop())
-        waiting.extend(children.get(found[-1], []))
-    return found
 
 
 def kill_when(process, moment):

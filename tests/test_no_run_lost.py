@@ -8,7 +8,8 @@ import time
 import pytest
 
 import run_files
-from conftest import ROOT, assert_one_line_usage_error, comparable, load, rank_says, run_train, train_command
+from conftest import (ROOT, assert_one_line_usage_error, comparable, load, rank_pid, run_train, train_command,
+                      wait_for_line)
 import training.launcher
 
 GAME = "cartpole_swingup"
@@ -19,13 +20,6 @@ NAME = "cartpole_swingup.cma.1.8"
 def popen_train(arguments, log_dir, env=None):
     return subprocess.Popen(train_command(arguments, log_dir), cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True, env=env)
-
-
-def wait_for_line(process, start):
-    for line in process.stdout:
-        if line.startswith(start):
-            return line
-    raise AssertionError("no line starting %r; stderr: %s" % (start, process.stderr.read()))
 
 
 @pytest.mark.slow
@@ -85,7 +79,7 @@ def test_fresh_keeps_the_old_run_aside_until_the_new_one_has_a_generation(tmp_pa
     # Killed before its first generation: the old files wait aside, and --resume says where.
     process = popen_train(slow + ["--generations", "1", "--fresh"], tmp_path)
     wait_for_line(process, "--fresh: the old run's files are in")
-    os.kill(rank_zero_pid(tmp_path), signal.SIGKILL)  # no chance to put anything back
+    os.kill(rank_pid(tmp_path, 0), signal.SIGKILL)  # no chance to put anything back
     process.wait(timeout=30)
     assert load(aside, slow_name, ".hist.json") == old_history and not os.path.exists(tmp_path / (slow_name + ".hist.json"))
     assert_one_line_usage_error(run_train(slow + ["--resume"], tmp_path, expect_status=None), str(aside))
@@ -103,26 +97,11 @@ def test_fresh_keeps_the_old_run_aside_until_the_new_one_has_a_generation(tmp_pa
     assert not aside.exists() and load(tmp_path, slow_name, ".hist.json") != old_history
 
 
-def rank_zero_pid(log_dir):
-    """The pid of rank 0 of the run writing to `log_dir`."""
-    for entry in os.listdir("/proc"):
-        try:
-            with open("/proc/%s/environ" % entry, "rb") as stream:
-                environment = stream.read().split(b"\0")
-            with open("/proc/%s/cmdline" % entry, "rb") as stream:
-                command = stream.read()
-        except OSError:
-            continue
-        if rank_says(environment, 0) and str(log_dir).encode() in command:
-            return int(entry)
-    raise AssertionError("no rank 0 found")
-
-
 @pytest.mark.slow
 def test_a_stopped_master_is_not_taken_for_a_silent_worker(tmp_path):
     process = popen_train(QUICK + ["--job_timeout", "3", "--generations", "400"], tmp_path)
     wait_for_line(process, "gen    1")
-    master = rank_zero_pid(tmp_path)
+    master = rank_pid(tmp_path, 0)
     os.kill(master, signal.SIGSTOP)
     time.sleep(6)
     os.kill(master, signal.SIGCONT)
@@ -141,7 +120,7 @@ def test_a_worker_waiting_for_its_resync_ends_when_the_master_goes_silent(tmp_pa
     process = popen_train([GAME, "-n", "1", "-t", "8", "-e", "1", "--silence_timeout", "3", "--generations", "400"],
                           tmp_path, env=drifting)
     wait_for_line(process, NAME + ":")
-    master = rank_zero_pid(tmp_path)
+    master = rank_pid(tmp_path, 0)
     time.sleep(1.5)
     os.kill(master, signal.SIGSTOP)
     try:

@@ -18,8 +18,8 @@ import pytest
 
 import run_files
 import mpi.launch
-from conftest import (ROOT, assert_one_line_usage_error, default_stop_signals, load, rank_says, run_train,
-                      start_train, train_command)
+from conftest import (ROOT, assert_one_line_usage_error, default_stop_signals, load, rank_pid, run_train,
+                      start_train, train_command, wait_for_line)
 
 LONG = "tests.broken_env:LongEpisodes-v0"
 LONG_NAME = "tests.broken_env_LongEpisodes-v0.cma.1.8"
@@ -29,21 +29,11 @@ STOP_EVALUATION = [LONG, "-n", "2", "-t", "4", "--train_max_steps", "10", "--gen
 STOP_BOUND_S = 3.0  # what a stop may take, signal to exit; the old way waited for the episode (or STOP_GRACE_S, 10 s)
 
 
-def wait_for_line(process, start, deadline_s=120):
-    """The first line of `process`'s stdout that starts with `start` (the lines before it are dropped)."""
-    deadline = time.monotonic() + deadline_s
-    for line in process.stdout:
-        if line.startswith(start):
-            return line
-        assert time.monotonic() < deadline, "no line starting %r in time" % start
-    raise AssertionError("no line starting %r; stderr: %s" % (start, process.stderr.read()))
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_a_stop_during_the_evaluation_at_the_stop_of_a_slow_env_is_answered_at_once(tmp_path, signum):
     process = start_train(STOP_EVALUATION, tmp_path, preexec_fn=default_stop_signals)
-    wait_for_line(process, "evaluating the mean over 4 fresh episodes")
+    wait_for_line(process, "evaluating the mean over 4 fresh episodes", deadline_s=120)
     time.sleep(1.0)  # both workers well into a 20 s episode
     process.send_signal(signum)
     signalled_at = time.monotonic()
@@ -64,7 +54,7 @@ def test_a_stop_during_the_evaluation_at_the_stop_of_a_slow_env_is_answered_at_o
 def test_a_stop_in_the_first_generation_of_a_slow_env_is_answered_at_once(tmp_path):
     # Training episodes of 20 s: no generation completes before the Ctrl-C.
     process = start_train([LONG, "-n", "2", "-t", "4"], tmp_path, preexec_fn=default_stop_signals)
-    wait_for_line(process, LONG_NAME + ":")
+    wait_for_line(process, LONG_NAME + ":", deadline_s=120)
     time.sleep(2.0)
     process.send_signal(signal.SIGINT)
     signalled_at = time.monotonic()
@@ -74,21 +64,6 @@ def test_a_stop_in_the_first_generation_of_a_slow_env_is_answered_at_once(tmp_pa
     assert took_s < STOP_BOUND_S, (took_s, stdout, stderr)
     assert process.returncode == 0 and stderr == "", stdout + stderr
     assert "stopped: interrupted by signal 2 before any generation completed" in stdout
-
-
-def rank_pid(log_dir, rank):
-    """The pid of MPI rank `rank` of the run writing to `log_dir`."""
-    for entry in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            with open("/proc/%s/environ" % entry, "rb") as stream:
-                environment = stream.read().split(b"\0")
-            with open("/proc/%s/cmdline" % entry, "rb") as stream:
-                command = stream.read()
-        except OSError:
-            continue
-        if rank_says(environment, rank) and str(log_dir).encode() in command:
-            return int(entry)
-    raise AssertionError("no rank %d found" % rank)
 
 
 def assert_one_error_line(completed_stderr, *fragments):
@@ -121,7 +96,7 @@ def test_a_silent_worker_ends_the_run_in_one_line_on_stderr(tmp_path):
 @pytest.mark.slow
 def test_a_killed_worker_ends_the_run_in_one_line_and_none_of_mpiexecs_block(tmp_path):
     process = start_train(["cartpole_swingup", "-n", "2", "-t", "4", "--generations", "100000"], tmp_path)
-    wait_for_line(process, "gen    2")
+    wait_for_line(process, "gen    2", deadline_s=120)
     os.kill(rank_pid(tmp_path, 1), signal.SIGKILL)
     stdout, stderr = process.communicate(timeout=60)
     assert process.returncode != 0

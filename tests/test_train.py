@@ -8,7 +8,8 @@ import time
 
 import pytest
 
-from conftest import MPIRUN, MPIRUN_ONE_RANK, ROOT, comparable, load, rank_says, run_train, start_train, train_command
+from conftest import (MPIRUN, MPIRUN_ONE_RANK, ROOT, comparable, descendants, load, rank_says, run_train,
+                      start_train, train_command)
 import mpi.protocol
 import mpi.rank
 import training.dispatcher
@@ -496,20 +497,7 @@ def start_training_and_wait_for_a_generation(log_dir):
 
 def rank_process(launcher_pid, rank):
     """The pid of MPI rank `rank` among the descendants of `launcher_pid` (read from /proc)."""
-    children = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open("/proc/%s/stat" % entry) as stream:
-                    parent = int(stream.read().rsplit(")", 1)[1].split()[1])
-            except OSError:
-                continue
-            children.setdefault(parent, []).append(int(entry))
-    descendants, frontier = [], [launcher_pid]
-    while frontier:
-        frontier = [child for pid in frontier for child in children.get(pid, [])]
-        descendants += frontier
-    for pid in descendants:
+    for pid in descendants(launcher_pid)[1:]:
         try:
             with open("/proc/%d/environ" % pid, "rb") as stream:
                 environment = stream.read().split(b"\0")

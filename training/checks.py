@@ -286,12 +286,11 @@ def journal_rows(checkpoint, journal, counts):
     if not (isinstance(counts, dict) and all(isinstance(counts.get(kind), int) for kind in ("history", "evaluations"))):
         raise UsageError("%s has no valid row counts: it is damaged or not ours; start over with --fresh" % checkpoint)
     try:
-        documents = run_files.read_json_lines(journal, "it holds the run's rows: put back the journal train.py "
-                                                       "wrote, or start over with --fresh")
+        rows = run_files.read_journal(journal, "it holds the run's rows: put back the journal train.py wrote, or "
+                                               "start over with --fresh")
     except cli.InputFileError as error:
         raise UsageError(str(error)) from None
-    history = [document["generation"] for document in documents if isinstance(document.get("generation"), dict)]
-    evaluations = [document["evaluation"] for document in documents if isinstance(document.get("evaluation"), dict)]
+    history, evaluations = rows["generation"], rows["evaluation"]
     if len(history) < counts["history"] or len(evaluations) < counts["evaluations"]:
         raise UsageError("%s holds %d generation and %d evaluation rows but the checkpoint has %d and %d: it is "
                          "damaged; start over with --fresh" % (journal, len(history), len(evaluations),
