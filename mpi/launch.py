@@ -34,11 +34,26 @@ from mpi.rank import (LATER_STOP_SIGNAL, RANK_TAKES_STOPS_LINE, TERMINAL_VARIABL
 # What a launcher sets for one rank, which a launch from inside that rank must not inherit. HYDRA_*
 # is not among them: those are the user's settings for mpiexec (Hydra gives its ranks none).
 _LAUNCHER_VARIABLE_PREFIXES = ("PMI_", "PMIX_", "OMPI_", "MPI_LOCAL", "HYDI_")
-# Options of an outer mpiexec that say where and how to start ranks, with the value each takes.
-_PLACEMENT_OPTIONS = ("f", "hostfile", "machinefile", "hosts", "host", "launcher", "launcher-exec", "bootstrap",
-                      "bootstrap-exec", "iface", "ppn")
+# ...but for the user's settings of Open MPI's parameters, which an outer Open MPI mpiexec passes to its rank
+# as they were given, beside these few of its own.
+_MCA_SETTING = re.compile(r"(OMPI|PRTE|PMIX)_MCA_")
+_OPEN_MPI_LAUNCH_SETTINGS = ("OMPI_MCA_PREFIXES", "OMPI_MCA_cpu_type", "OMPI_MCA_initial_wdir", "OMPI_MCA_num_procs")
+# Options of an outer mpiexec that say where and how to start ranks, in either MPI's spelling (dashes dropped):
+# the hostfile and the host list, which the relaunch passes on in its own MPI's spelling, and the rest as given,
+# with the number of values each takes.
+_HOSTFILE_OPTIONS = ("f", "hostfile", "machinefile", "default-hostfile")
+_HOSTS_OPTIONS = ("hosts", "host", "H")
+_PLACEMENT_OPTIONS = dict([(name, 1) for name in _HOSTFILE_OPTIONS + _HOSTS_OPTIONS + (
+    "launcher", "launcher-exec", "bootstrap", "bootstrap-exec", "iface", "ppn", "map-by")]
+    + [(name, 2) for name in ("mca", "prtemca", "pmixmca", "gmca")])
+# Variables of the launcher's environment that describe its own host or shell, which Open MPI's mpiexec is not
+# asked to pass on to the ranks on other hosts (it passes none unless asked; Hydra passes them all).
+_HOST_OWN_VARIABLES = ("_", "PWD", "OLDPWD", "SHLVL", "HOSTNAME", "PRTE_LAUNCHED", "PRTE_SHARED_FS",
+                       "OPAL_USER_PARAMS_GIVEN")
+_HOST_OWN_PREFIXES = ("SSH_", "OPAL_", "PRTE_")
+_VARIABLE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
-_MPIEXEC_NAMES = ("mpiexec", "mpirun", "mpiexec.hydra")
+_MPIEXEC_NAMES = ("mpiexec", "mpirun", "mpiexec.hydra", "prterun")
 _HOSTFILE_ENTRY = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*(:[1-9][0-9]*)?")
 _HOSTFILE_MAX_BYTES = 1 << 20
 
@@ -174,10 +189,10 @@ def placement_arguments(hostfile=None, library=None):
     """
     if hostfile is not None:
         return launcher_options(library, hostfile_for(library, hostfile))
-    arguments = _outer_mpiexec_placement() if launcher_world_size() == 1 else []
+    arguments = _outer_mpiexec_placement(library) if launcher_world_size() == 1 else []
     if not any(argument in ("-f", "-hosts") for argument in arguments) and os.environ.get("HYDRA_HOST_FILE"):
         read_hostfile(os.environ["HYDRA_HOST_FILE"])
-    placed = any(argument.lstrip("-") in ("f", "hostfile", "machinefile", "host", "hosts") for argument in arguments)
+    placed = any(argument in ("-f", "-hosts", "--hostfile", "--host") for argument in arguments)
     return [option for option in launcher_options(library) if not (placed and option == "--oversubscribe")] + arguments
 
 
@@ -211,34 +226,44 @@ def _parent_pid(pid):
         return 0
 
 
-def _outer_mpiexec_placement():
+def _outer_mpiexec_placement(library):
     """For the only rank of an outer mpiexec: that mpiexec's placement options, read from its command line
     when it is an ancestor of this process; [] when it was given none. LaunchError when it runs on another
-    host (Hydra's proxy is this process's parent but no mpiexec is among its ancestors)."""
-    pid, hydra_proxy = os.getppid(), None
+    host (the rank's parent is Hydra's proxy or Open MPI's daemon, but no mpiexec is among its ancestors)."""
+    pid, far_launcher = os.getppid(), None
     for _ in range(16):
         if pid <= 1:
             break
         command = _process_command_line(pid)
         name = os.path.basename(command[0]) if command else ""
         if name in _MPIEXEC_NAMES:
-            return _placement_options(command[1:], "/proc/%d/cwd" % pid)
-        if name == "hydra_pmi_proxy" and hydra_proxy is None:
-            hydra_proxy = command
+            return _placement_options(command[1:], "/proc/%d/cwd" % pid, library)
+        if name in ("hydra_pmi_proxy", "prted") and far_launcher is None:
+            far_launcher = _launcher_host(name, command)
         pid = _parent_pid(pid)
-    if hydra_proxy is None:
-        return []  # another launcher (srun, Open MPI's): relaunch here, as before
-    control = hydra_proxy[hydra_proxy.index("--control-port") + 1] if "--control-port" in hydra_proxy else "?"
-    launcher_host = control.rsplit(":", 1)[0]
+    if far_launcher is None:
+        return []  # another launcher (srun): relaunch here, as before
     raise LaunchError(
         "this is the only rank of an mpirun on %s, and cannot see from %s which hosts it was given: start every "
-        "rank with `mpirun -f HOSTS -np N+1 python train.py ...`, or run `python train.py ... --hostfile HOSTS`"
-        % (launcher_host, os.uname().nodename))
+        "rank with `mpirun --hostfile HOSTS -np N+1 python train.py ...`, or run `python train.py ... --hostfile "
+        "HOSTS`" % (far_launcher, os.uname().nodename))
 
 
-def _placement_options(arguments, working_directory):
+def _launcher_host(name, command):
+    """The host of the mpiexec whose proxy (Hydra's hydra_pmi_proxy) or daemon (Open MPI's prted) ran `command`:
+    Hydra's names it in --control-port HOST:PORT, Open MPI's in its job's name, prterun-HOST-PID@N."""
+    if name == "hydra_pmi_proxy":
+        control = command[command.index("--control-port") + 1] if "--control-port" in command else "?"
+        return control.rsplit(":", 1)[0]
+    job = re.search(r"\bprterun-(.+)-[0-9]+@[0-9]+", " ".join(command))
+    return job.group(1) if job else "another host"
+
+
+def _placement_options(arguments, working_directory, library=None):
     """The placement options (see _PLACEMENT_OPTIONS) among an mpiexec's `arguments`, before the program
-    (this process's own command line, or failing that the word naming this script); paths made absolute."""
+    (this process's own command line, or failing that the word naming this script), as `library`'s mpiexec takes
+    them: its spelling of the hostfile (a copy in its syntax if need be, see hostfile_for) and of the host list,
+    paths made absolute, the rest as given. Either MPI's options are read, `--name value` and `--name=value`."""
     own = _process_command_line(os.getpid())
     if own and len(arguments) > len(own) and arguments[-len(own):] == own:
         options = arguments[:-len(own)]
@@ -246,26 +271,50 @@ def _placement_options(arguments, working_directory):
         scripts = {"train.py", os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "train.py"}
         ends = [index for index, word in enumerate(arguments) if os.path.basename(word) in scripts]
         options = arguments[:ends[0]] if ends else arguments
-    found = []
-    for index, word in enumerate(options[:-1]):
-        name = word.lstrip("-")
+    open_mpi = library is not None and library.family == "Open MPI"
+    found, index = [], 0
+    while index < len(options):
+        word, index = options[index], index + 1
+        name, equals, joined = word.lstrip("-").partition("=")
         if not word.startswith("-") or name not in _PLACEMENT_OPTIONS:
             continue
-        value = options[index + 1]
-        is_hostfile = name in ("f", "hostfile", "machinefile")
-        if is_hostfile or name.endswith("-exec") and os.sep in value:  # a bare name is looked up on PATH
-            value = os.path.join(os.path.realpath(working_directory), value)
-        if is_hostfile:
-            read_hostfile(value)
-            name = "f"
-        found += ["-hosts" if name == "host" else "-" + name, value]
+        values = [joined] if equals else []
+        values += options[index:index + _PLACEMENT_OPTIONS[name] - len(values)]
+        index += _PLACEMENT_OPTIONS[name] - (1 if equals else 0)
+        if len(values) < _PLACEMENT_OPTIONS[name]:
+            break
+        if name in _HOSTFILE_OPTIONS:
+            found += ["--hostfile" if open_mpi else "-f",
+                      hostfile_for(library, os.path.join(os.path.realpath(working_directory), values[0]))]
+        elif name in _HOSTS_OPTIONS:
+            found += ["--host" if open_mpi else "-hosts", values[0]]
+        else:
+            if name.endswith("-exec") and os.sep in values[0]:  # a bare name is looked up on PATH
+                values[0] = os.path.join(os.path.realpath(working_directory), values[0])
+            found += [word.partition("=")[0]] + values
     return found
 
 
+def forwarded_environment_options(library, environment):
+    """The options that give the ranks on every host the launcher's environment: Open MPI's mpiexec passes
+    none of it to another host's ranks unless named with -x (Hydra passes it all), and without it they would
+    run with other BLAS settings (and other rounding) than rank 0, and without the launcher's own variables."""
+    if library is None or library.family != "Open MPI":
+        return []
+    options = []
+    for name in sorted(environment):
+        if _VARIABLE_NAME.fullmatch(name) and name not in _HOST_OWN_VARIABLES \
+                and not name.startswith(_HOST_OWN_PREFIXES + _LAUNCHER_VARIABLE_PREFIXES):
+            options += ["-x", name]
+    return options
+
+
 def rank_environment():
-    """This process's environment minus an outer launcher's variables, plus one BLAS thread."""
+    """This process's environment minus an outer launcher's variables (but the user's MCA settings for Open MPI),
+    plus one BLAS thread."""
     env = {key: value for key, value in os.environ.items()
-           if not key.startswith(_LAUNCHER_VARIABLE_PREFIXES)}
+           if not key.startswith(_LAUNCHER_VARIABLE_PREFIXES)
+           or _MCA_SETTING.match(key) and key not in _OPEN_MPI_LAUNCH_SETTINGS}
     # Ranks already fill the cores; a multi-threaded BLAS in each would oversubscribe them.
     for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(name, "1")
@@ -513,7 +562,10 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
     refuse_inside_a_slurm_step(num_ranks)
     library = mpi.rank.mpi_library()
     placement = placement_arguments(hostfile, library)
-    argv = [find_mpiexec(library)] + placement + ["-n", str(num_ranks)] + list(command)
+    told = {WATCH_VARIABLE: "1", TERMINAL_VARIABLE: "1" if _is_a_terminal(sys.stdout) else "0"}
+    environment = dict(rank_environment(), **told)
+    argv = [find_mpiexec(library)] + placement + forwarded_environment_options(library, environment) + [
+        "-n", str(num_ranks)] + list(command)
     _set_child_subreaper()
     children_before = set(_own_children())
 
@@ -556,9 +608,8 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
     # Installed before mpiexec starts: a stop signal from here on is held until the ranks take it, never lost.
     previous = {signum: signal.signal(signum, stops.receive) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
-        told = {WATCH_VARIABLE: "1", TERMINAL_VARIABLE: "1" if _is_a_terminal(sys.stdout) else "0"}
         # stdin: mpiexec would hand ours to rank 0, swallowing what a calling shell loop reads next.
-        child = subprocess.Popen(argv, env=dict(rank_environment(), **told), start_new_session=True,
+        child = subprocess.Popen(argv, env=environment, start_new_session=True,
                                  stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                  preexec_fn=_terminate_with_parent)
         stops.start(child)

@@ -13,8 +13,8 @@ import pytest
 
 import mpi.launch
 import mpi.rank
-from conftest import (NETNS_HOSTS, ROOT, assert_one_line_usage_error, comparable, load, namespace_cluster, run_train,
-                      script_command)
+from conftest import (MPI_FAMILIES, NETNS_HOSTS, ROOT, MpiVenv, assert_one_line_usage_error, comparable, load, mpi_venv,
+                      namespace_cluster, run_train, script_command)
 
 ARGS = ["cartpole_swingup", "-o", "pepg", "-n", "4", "-t", "2", "--generations", "3", "-e", "1",
         "--eval_steps", "2", "--eval_episodes", "2"]
@@ -27,7 +27,9 @@ RANKS_PER_HOST = "ranks per host: h1 2, h2 2, h3 1"
 def cluster(tmp_path_factory):
     """Hosts h1..h3 for the module's tests."""
     with namespace_cluster(str(tmp_path_factory.mktemp("cluster")),
-                           {"hosts": LAYOUT, "hosts_h2_first": "h2:2\nh3:2\nh1:1\n"}) as directory:
+                           {"hosts": LAYOUT, "hosts_open_mpi": MpiVenv("Open MPI", "").hostfile(LAYOUT),
+                            "hosts_h2_first": "h2:2\nh3:2\nh1:1\n",
+                            "hosts_h2_first_open_mpi": "h2 slots=2\nh3 slots=2\nh1 slots=1\n"}) as directory:
         yield directory
 
 
@@ -42,9 +44,9 @@ def link_bytes(cluster):
 
 
 def run_on_h1(cluster, command, extra_env=None, timeout=120):
-    """`command` on h1, Hydra reaching the others over the cluster's ssh; output captured."""
-    env = dict(os.environ, HYDRA_LAUNCHER="ssh", HYDRA_LAUNCHER_EXEC=os.path.join(cluster, "ssh"),
-               **(extra_env or {}))
+    """`command` on h1, output captured; `extra_env` should say how the MPI reaches the others over the cluster's
+    ssh (MpiVenv.cluster_environment)."""
+    env = dict(os.environ, **(extra_env or {}))
     return subprocess.run(["bash", NETNS_HOSTS, "run", cluster, "h1"] + command, cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
@@ -56,34 +58,56 @@ def single_host_run(tmp_path_factory):
     return log_dir
 
 
-def launch(mode, cluster, log_dir):
-    """The command and environment of one launch mode, all on the cluster's hosts."""
-    hosts = os.path.join(cluster, "hosts")
-    train = script_command("train.py", *ARGS) + ["--log_dir", str(log_dir)]
-    mpirun = os.path.join(os.path.dirname(sys.executable), "mpirun")
+LAUNCH_MODES = {"MPICH": ["--hostfile", "HYDRA_HOST_FILE", "mpirun -np 1", "mpirun -np 5"],
+                "Open MPI": ["--hostfile", "mpirun -np 1", "mpirun -np 5"]}
+
+
+def blas_settings(mpi):
+    """What a user passes Open MPI's mpirun so that ranks on other hosts get the BLAS settings of this one (-x for
+    each; Hydra passes the whole environment): without them they may pick other kernels, and round otherwise."""
+    names = sorted(name for name in os.environ if name.startswith(("OPENBLAS_", "OMP_", "MKL_")))
+    return [word for name in names for word in ("-x", name)] if mpi.open_mpi else []
+
+
+def launch(mode, mpi, cluster, log_dir):
+    """The command and environment of one launch mode under `mpi` (an MpiVenv), all on the cluster's hosts."""
+    hosts = os.path.join(cluster, "hosts" if not mpi.open_mpi else "hosts_open_mpi")
+    train = mpi.train(*ARGS) + ["--log_dir", str(log_dir)]
+    reach = mpi.cluster_environment(cluster)
+    hostfile_option = "--hostfile" if mpi.open_mpi else "-f"
     return {
-        "--hostfile": (train + ["--hostfile", hosts], {}),
-        "HYDRA_HOST_FILE": (train, {"HYDRA_HOST_FILE": hosts}),
-        "mpirun -np 1": ([mpirun, "-f", hosts, "-np", "1"] + train, {}),
-        "mpirun -np 5": ([mpirun, "-f", hosts, "-np", "5"] + train, {}),
+        "--hostfile": (train + ["--hostfile", hosts], reach),
+        "HYDRA_HOST_FILE": (train, dict(reach, HYDRA_HOST_FILE=hosts)),
+        "mpirun -np 1": (mpi.mpirun(*mpi.cluster_options(cluster), hostfile_option, hosts, "-np", "1") + train, reach),
+        "mpirun -np 5": (mpi.mpirun(hostfile_option, hosts, *blas_settings(mpi), "-np", "5") + train, reach),
     }[mode]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["--hostfile", "HYDRA_HOST_FILE", "mpirun -np 1", "mpirun -np 5"])
-def test_every_launch_mode_runs_on_every_host(cluster, single_host_run, tmp_path, mode):
-    command, extra_env = launch(mode, cluster, tmp_path)
+@pytest.mark.parametrize("family, mode", [(family, mode) for family in MPI_FAMILIES for mode in LAUNCH_MODES[family]])
+def test_every_launch_mode_runs_on_every_host(cluster, single_host_run, tmp_path, family, mode):
+    """Under either MPI: ranks on every host, MPI's bytes across the links, and the one-host run's history (which
+    is MPICH's: the same run under Open MPI across hosts is the same run, bit for bit)."""
+    mpi = mpi_venv(family)
+    command, extra_env = launch(mode, mpi, cluster, tmp_path)
     before = link_bytes(cluster)
     completed = run_on_h1(cluster, command, extra_env)
     after = link_bytes(cluster)
     assert completed.returncode == 0, completed.stdout + completed.stderr
     assert RANKS_PER_HOST in completed.stdout.splitlines(), completed.stdout
+    assert "MPI: %s " % family in completed.stdout, completed.stdout
+    # Every host's ranks have the launcher's environment: the same BLAS settings, hence the same rounding as rank 0,
+    # so no replica needs resynchronising. Open MPI's mpiexec passes it to other hosts only when told to: train.py's
+    # own launch tells it, and the user's `mpirun -np 5` is given -x (blas_settings).
+    assert "resynchronised" not in completed.stdout, completed.stdout
     crossed = {link: after[link] - before[link] for link in after}
-    print("%s: bytes across the links %s" % (mode, crossed))
-    # Hydra talks only between h1 and each other host; all that passes between h2 and h3 is MPI's
-    # (h2's workers and h3's), which a transport that took them for one machine would keep in memory.
-    assert crossed[("h2", "h3")] > 4096, crossed
+    print("%s, %s: bytes across the links %s" % (family, mode, crossed))
     assert crossed[("h1", "h2")] > 4096 and crossed[("h1", "h3")] > 4096, crossed
+    if not mpi.open_mpi:
+        # Hydra talks only between h1 and each other host; all that passes between h2 and h3 is MPI's
+        # (h2's workers and h3's), which a transport that took them for one machine would keep in memory.
+        # Open MPI's TCP transport joins two ranks only once they talk, and workers never talk to each other.
+        assert crossed[("h2", "h3")] > 4096, crossed
     history = load(tmp_path, RUN, ".hist.json")
     assert len(history["rows"]) == 3
     assert comparable(history) == comparable(load(single_host_run, RUN, ".hist.json"))
@@ -91,11 +115,15 @@ def test_every_launch_mode_runs_on_every_host(cluster, single_host_run, tmp_path
 
 
 @pytest.mark.slow
-def test_a_lone_rank_far_from_its_mpirun_says_what_to_run(cluster, tmp_path):
-    """`mpirun -f HOSTS -np 1` whose rank lands on another host than mpirun's cannot see the hosts."""
-    train = script_command("train.py", *ARGS) + ["--log_dir", str(tmp_path)]
-    mpirun = os.path.join(os.path.dirname(sys.executable), "mpirun")
-    completed = run_on_h1(cluster, [mpirun, "-f", os.path.join(cluster, "hosts_h2_first"), "-np", "1"] + train)
+@pytest.mark.parametrize("family", MPI_FAMILIES)
+def test_a_lone_rank_far_from_its_mpirun_says_what_to_run(cluster, tmp_path, family):
+    """`mpirun HOSTS -np 1` whose rank lands on another host than mpirun's cannot see the hosts."""
+    mpi = mpi_venv(family)
+    train = mpi.train(*ARGS) + ["--log_dir", str(tmp_path)]
+    hosts = os.path.join(cluster, "hosts_h2_first")
+    placed = mpi.mpirun("--hostfile", hosts + "_open_mpi", "-np", "1") if mpi.open_mpi else mpi.mpirun(
+        "-f", hosts, "-np", "1")
+    completed = run_on_h1(cluster, placed + train, mpi.cluster_environment(cluster))
     assert_one_line_usage_error(completed, "mpirun on h1", "from h2", "--hostfile HOSTS", "-np N+1")
 
 
