@@ -63,7 +63,9 @@ def main(argv=None):
             status = mpi.launch.run_under_mpiexec(settings.num_worker + 1,
                                                   [sys.executable, os.path.abspath(__file__)] + command,
                                                   hostfile=settings.hostfile, outcome=outcome)
-            if status in (0, 2) and not outcome.gone:  # done, or a usage error the master put in one line
+            # Done (the master said it stopped), or a usage error the master put in one line. A job that ended with
+            # status 0 but no word from the master was ended by the MPI (Open MPI's, on losing a host's daemon).
+            if not outcome.gone and (status == 2 or status == 0 and outcome.stop_said):
                 return status
             saved = launcher.saved_generations(paths["checkpoint"])
             if outcome.interrupted:  # the user's stop ended the job: mpiexec ended the other ranks, none died
@@ -71,7 +73,7 @@ def main(argv=None):
                     print("stopped: interrupted; %s" % launcher.saved_and_next(paths, argv, script, saved), file=sys.stderr,
                           flush=True)
                 return 128 + signal.SIGINT
-            why = outcome.died() or ("the MPI job failed (mpiexec status %d%s)" % (
+            why = outcome.died() or outcome.lost() or ("the MPI job failed (mpiexec status %d%s)" % (
                 status, "; %s" % outcome.hydra_exit if outcome.hydra_exit else ""))
             if saved and restarted < settings.restarts:
                 restarted += 1
@@ -82,7 +84,7 @@ def main(argv=None):
                 continue
             if outcome.died() or not outcome.errors:  # else the master's own error line said what is saved
                 print("error: %s; %s" % (why, launcher.saved_and_next(paths, argv, script, saved)), file=sys.stderr, flush=True)
-            return status
+            return status or 1
     except (UsageError, mpi.launch.LaunchError) as error:
         print("error: %s" % cli.shortened(str(error)), file=sys.stderr)  # bounded, whatever a message quoted
         return 2

@@ -342,11 +342,20 @@ class LaunchOutcome:
     left_over: int = 0  # processes of the job still running after mpiexec ended, which the launcher ended
     stop_said: bool = False  # a rank printed a `stopped: ` line (the master, or rank 0 while starting)
     mpi_ending_seen: bool = False  # a block of the MPI library's own account of the job's end came (and was hidden)
+    lost_host: str = ""  # the host whose daemon Open MPI lost (a partition or a lost node), as its notice names it
+    mpiexec_ended: bool = False  # mpiexec still ran ENDING_GRACE_S after the job's end was said: the launcher ended it
 
     def ending_said(self):
         """True once a rank, a watcher or the MPI library has said the job ends: the MPI's chatter about it is
         not shown from then on (see _MpiChatter), the one line of the rank or the launcher says it."""
         return bool(self.errors or self.stop_said or self.gone or self.mpi_ending_seen)
+
+    def lost(self):
+        """`the MPI lost its daemon on host H ...` when Open MPI ended the job for that, else None."""
+        if not self.lost_host:
+            return None
+        return ("the MPI lost its daemon on host %s, and ended the job: the host is unreachable (a network partition "
+                "or a lost node)" % self.lost_host)
 
     def died(self):
         """`rank R on host H died (killed, signal 9)...` for the rank a watcher saw go first (by the watchers'
@@ -359,6 +368,11 @@ class LaunchOutcome:
         return "rank %d on host %s died%s; pid %d there" % (rank, host, how, pid)
 
 
+# How long mpiexec may take to end the job once a rank or the MPI has said it ends (a rank's `error: ` or `stopped: `
+# line, an MPI's abort notice): both MPIs end it in under a second, but Open MPI's waits for ever for the daemon of a
+# host that a partition cut off, so the launcher then ends mpiexec itself.
+ENDING_GRACE_S = 5.0
+
 _HYDRA_EXIT = re.compile(r"(?:YOUR APPLICATION TERMINATED WITH THE EXIT STRING: (?P<string>.+)|=\s+EXIT CODE: (?P<code>-?[0-9]+))")
 # Open MPI's account of a rank that a signal ended: `... exited on signal 9 (Killed).`
 _OPEN_MPI_SIGNAL_EXIT = re.compile(r"exited on signal (?P<signal>[0-9]+) \((?P<name>[^)]+)\)")
@@ -368,13 +382,18 @@ _OPEN_MPI_SIGNAL_EXIT = re.compile(r"exited on signal (?P<signal>[0-9]+) \((?P<n
 _MPI_ENDING_LINE = re.compile(
     r"[\s\x00]*$|\s*(?:Abort\(-?[0-9]+\) on node |\[[^\]\s]+[:@][^\]\s]+\] |(?:prterun|mpirun|mpiexec|orterun)\b.*\b(?:has "
     r"exited|noticed)|YOUR APPLICATION TERMINATED WITH|This typically refers to a problem with your application|Please "
-    r"see the FAQ page)|.*\bMPI_(?:ABORT|Abort)\b")
+    r"see the FAQ page|[0-9]+ more process(?:es)? ha(?:s|ve) sent help message|Set MCA parameter \S+ to 0 to see all "
+    r"help)|.*\bMPI_(?:ABORT|Abort)\b")
+
+# Open MPI's notice that it lost a host's daemon, and ends the job: `Remote daemon: [prterun-h1-26355@0,2] on node h3`.
+_OPEN_MPI_LOST_DAEMON = re.compile(r"Remote daemon:\s*\S+ on node (?P<host>\S+)")
 
 # A rule of dashes or equal signs: Hydra's BAD TERMINATION and Open MPI's MPI_ABORT notices are blocks between two.
 _RULE_LINE = re.compile(r"\s*(?:-{20,}|={20,})\s*")
 # What makes a block between rules the MPI's account of the job's end, whatever was said before it.
 _MPI_ENDING_MARK = re.compile(r"MPI_ABORT|MPI_Abort|BAD TERMINATION|has exited due to|EXIT CODE|EXIT STRING|"
-                              r"noticed that process|(?:mpirun|prterun|mpiexec) (?:detected|noticed)")
+                              r"noticed that process|(?:mpirun|prterun|mpiexec) (?:detected|noticed)|"
+                              r"lost communication with a remote daemon")
 
 
 class _MpiChatter:
@@ -470,6 +489,20 @@ def _own_children():
         if name.isdigit() and _parent_pid(int(name)) == os.getpid():
             children.append(int(name))
     return children
+
+
+def _end_mpiexec(child):
+    """End an mpiexec that outlives its job (SIGTERM to its session, SIGKILL after ENDING_GRACE_S); its status."""
+    for signum in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(child.pid, signum)
+        except ProcessLookupError:
+            pass
+        try:
+            return child.wait(timeout=ENDING_GRACE_S)
+        except subprocess.TimeoutExpired:
+            continue
+    return child.wait()
 
 
 def _end_left_over(children_before):
@@ -600,6 +633,9 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
                                       if by_signal else text)
             elif hydra and not outcome.hydra_exit:
                 outcome.hydra_exit = "exit code %s" % hydra.group("code")
+            lost = _OPEN_MPI_LOST_DAEMON.search(line)
+            if lost and not outcome.lost_host:
+                outcome.lost_host = lost.group("host")
             signalled = _OPEN_MPI_SIGNAL_EXIT.search(line)
             if signalled and not outcome.hydra_exit:
                 outcome.hydra_exit = "%s, signal %s" % (signalled.group("name").lower(), signalled.group("signal"))
@@ -615,10 +651,18 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
         stops.start(child)
         readers = [_OutputReader(child.stdout, getattr(sys.stdout, "buffer", sys.stdout), on_line, _MpiChatter(outcome)),
                    _OutputReader(child.stderr, getattr(sys.stderr, "buffer", sys.stderr), on_line, _MpiChatter(outcome))]
+        ending_said_at = None
         while True:
             try:
-                outcome.status = child.wait()
+                outcome.status = child.wait(timeout=0.1)
                 break
+            except subprocess.TimeoutExpired:
+                if ending_said_at is None and outcome.ending_said():
+                    ending_said_at = time.monotonic()
+                if ending_said_at is not None and time.monotonic() - ending_said_at > ENDING_GRACE_S:
+                    outcome.status = _end_mpiexec(child)
+                    outcome.mpiexec_ended = True
+                    break
             except InterruptedError:
                 continue
         # The pipes close when every process holding them has ended: mpiexec's leftovers may hold them.

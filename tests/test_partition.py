@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-from conftest import NETNS_HOSTS, ROOT, comparable, load, namespace_cluster, rank_says, script_command
+from conftest import MPI_FAMILIES, NETNS_HOSTS, ROOT, MpiVenv, comparable, load, mpi_venv, namespace_cluster, rank_says
 import mpi.launch
 import mpi.rank
 
@@ -145,16 +145,17 @@ def assert_nothing_left(text, within_s=5.0):
     assert not left, "left running: %s" % left
 
 
-def train_args(log_dir, *extra):
-    return script_command("train.py", *ARGS) + ["--log_dir", str(log_dir)] + [str(word) for word in extra]
+def train_args(mpi, log_dir, *extra):
+    """train.py's command under `mpi` (an MpiVenv), writing to `log_dir`."""
+    return mpi.train(*ARGS) + ["--log_dir", str(log_dir)] + [str(word) for word in extra]
 
 
 # --------------------------------------------------------------------------- one host
 
 
-def kill_a_worker_after_generation_2(log_dir, arguments, wait_s):
+def kill_a_worker_after_generation_2(mpi, log_dir, arguments, wait_s):
     """(the run, its exit status or None) of `-n 2 -t 2 arguments` whose rank 1 was killed (-9) after generation 2."""
-    run = Training(train_args(log_dir, "-n", "2", "-t", "2", *arguments))
+    run = Training(train_args(mpi, log_dir, "-n", "2", "-t", "2", *arguments))
     try:
         run.wait_for_line(r"^gen +2 ")
         os.kill(rank_pid(log_dir, 1), signal.SIGKILL)
@@ -164,17 +165,21 @@ def kill_a_worker_after_generation_2(log_dir, arguments, wait_s):
 
 
 @pytest.mark.slow
-def test_a_killed_worker_is_named_with_what_is_saved_and_what_continues(tmp_path):
+@pytest.mark.parametrize("family", MPI_FAMILIES)
+def test_a_killed_worker_is_named_with_what_is_saved_and_what_continues(tmp_path, family):
     """kill -9 of a worker: mpiexec ends the job at once, and the launcher's one line says which rank on which
-    host died, which generation is saved where, and the command that continues; no rank or watcher is left."""
-    run, status = kill_a_worker_after_generation_2(tmp_path, ["--generations", "100000"], wait_s=30)
+    host died, which generation is saved where, and the command that continues; no rank or watcher is left.
+    Under Open MPI the master's abort comes before its mpiexec says how the rank ended: the line says less."""
+    mpi = mpi_venv(family)
+    run, status = kill_a_worker_after_generation_2(mpi, tmp_path, ["--generations", "100000"], wait_s=30)
     assert status not in (None, 0), run.output()
     last = run.error_lines()[-1] if run.error_lines() else ""
     node = platform.node()
     # The rank named is the one whose watcher saw its rank go first (see the test below). Before the notes carried
     # that time, the first note to arrive named it, and another rank was named about once in twenty kills; that was
     # not seen again in 28 kills here, with or without the times, so whether they cure it is unproven: any rank passes.
-    assert re.match(r"error: rank [0-2] on host %s died \(killed, signal 9\)" % re.escape(node), last), run.output()
+    how = r"( \(killed, signal 9\))?" if mpi.open_mpi else r" \(killed, signal 9\)"
+    assert re.match(r"error: rank [0-2] on host %s died%s; " % (re.escape(node), how), last), run.output()
     saved = re.search(r"generation ([0-9]+) is saved in (\S+); continue with: (.+)$", last)
     assert saved, last
     assert os.path.exists(saved.group(2)) and load(tmp_path, "cartpole_swingup.pepg.1.4", ".json")["generation"] \
@@ -216,12 +221,17 @@ def test_the_rank_named_is_the_one_whose_watcher_saw_it_go_first():
 
 
 @pytest.mark.slow
-def test_restarts_continue_a_run_whose_worker_died_and_it_is_the_uninterrupted_run(tmp_path):
+@pytest.mark.parametrize("family", MPI_FAMILIES)
+def test_restarts_continue_a_run_whose_worker_died_and_it_is_the_uninterrupted_run(tmp_path, family):
+    """--restarts 1: the run continues by itself after a worker is killed, and is the run that was never killed
+    (run under MPICH: the same run under either MPI)."""
+    mpi = mpi_venv(family)
     plain, restarted = tmp_path / "plain", tmp_path / "restarted"
-    completed = subprocess.run(train_args(plain, "-n", "2", "-t", "2", "--generations", "30"), cwd=ROOT,
-                               capture_output=True, text=True, timeout=120)
+    completed = subprocess.run(train_args(mpi_venv("MPICH"), plain, "-n", "2", "-t", "2", "--generations", "30"),
+                               cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert completed.returncode == 0, completed.stdout + completed.stderr
-    run, status = kill_a_worker_after_generation_2(restarted, ["--generations", "30", "--restarts", "1"], wait_s=120)
+    run, status = kill_a_worker_after_generation_2(mpi, restarted, ["--generations", "30", "--restarts", "1"],
+                                                   wait_s=120)
     assert status == 0, run.output()
     restarts = [line for _, line in run.lines if line.startswith("restart ")]
     assert len(restarts) == 1 and re.match(r"restart 1 of 1: rank [0-2] on host", restarts[0]), run.output()
@@ -238,7 +248,7 @@ def test_a_slow_environment_is_not_ended_by_the_silence_bound(tmp_path):
     """Steps of 0.25 s, episodes of 2 to 24 steps (up to 6 s), --silence_timeout 3: every worker steps (and says
     so) or waits for the master, who is waiting for the others; nobody is silent, nothing ends the run."""
     completed = subprocess.run(
-        script_command("train.py", "tests.broken_env:SlowSteps-v0", "-o", "pepg", "-n", "3", "-t", "2",
+        mpi_venv("MPICH").train("tests.broken_env:SlowSteps-v0", "-o", "pepg", "-n", "3", "-t", "2",
                        "--generations", "2", "--eval_steps", "0", "--eval_episodes", "2", "--silence_timeout", "3",
                        "--log_dir", tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert completed.returncode == 0, completed.stdout + completed.stderr
@@ -251,16 +261,24 @@ def test_a_slow_environment_is_not_ended_by_the_silence_bound(tmp_path):
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     """Hosts h1..h3 for the module's tests."""
-    with namespace_cluster(str(tmp_path_factory.mktemp("partition_cluster")), {"hosts": LAYOUT}) as directory:
+    with namespace_cluster(str(tmp_path_factory.mktemp("partition_cluster")),
+                           {"hosts": LAYOUT, "hosts_open_mpi": MpiVenv("Open MPI", "").hostfile(LAYOUT)}) as directory:
         yield directory
 
 
-def on_the_cluster(cluster, log_dir, *extra, env=None):
-    """train.py started on h1, its ranks on h1..h3 (LAYOUT) over the cluster's ssh."""
-    environment = dict(os.environ, HYDRA_LAUNCHER="ssh", HYDRA_LAUNCHER_EXEC=os.path.join(cluster, "ssh"),
-                       **(env or {}))
+# Open MPI's daemon on a host cut off from mpirun ends when TCP keepalive says its lifeline is gone: by default after
+# 300 + 9 x 20 s, here after 1 + 2 x 1 s, so that the test sees that host idle soon after (Hydra's proxy ends with the
+# ssh session, which the cluster's sshd ends 3 s after its client stops answering).
+FAST_LIFELINE = {"PRTE_MCA_oob_tcp_keepalive_time": "1", "PRTE_MCA_oob_tcp_keepalive_intvl": "1",
+                 "PRTE_MCA_oob_tcp_keepalive_probes": "2"}
+
+
+def on_the_cluster(mpi, cluster, log_dir, *extra, env=None):
+    """train.py under `mpi` started on h1, its ranks on h1..h3 (LAYOUT) over the cluster's ssh."""
+    environment = dict(os.environ, **mpi.cluster_environment(cluster), **(env or {}))
+    hosts = os.path.join(cluster, "hosts_open_mpi" if mpi.open_mpi else "hosts")
     command = ["bash", NETNS_HOSTS, "run", cluster, "h1"] + train_args(
-        log_dir, "-n", "4", "-t", "2", "--generations", "100000", "--hostfile", os.path.join(cluster, "hosts"), *extra)
+        mpi, log_dir, "-n", "4", "-t", "2", "--generations", "100000", "--hostfile", hosts, *extra)
     return Training(command, env=environment)
 
 
@@ -283,9 +301,13 @@ def wait_until_the_hosts_are_idle(cluster, within_s):
 
 
 @pytest.mark.slow
-def test_a_host_cut_off_ends_the_run_within_the_silence_timeout_naming_it(cluster, tmp_path):
+@pytest.mark.parametrize("family", MPI_FAMILIES)
+def test_a_host_cut_off_ends_the_run_within_the_silence_timeout_naming_it(cluster, tmp_path, family):
+    """MPICH: the master's silence bound names the rank. Open MPI (with FAST_LIFELINE) notices the lost daemon first,
+    ends the job, and the launcher's line names the host."""
     silence_s = 8
-    run = on_the_cluster(cluster, tmp_path, "--silence_timeout", silence_s)
+    mpi = mpi_venv(family)
+    run = on_the_cluster(mpi, cluster, tmp_path, "--silence_timeout", silence_s, env=FAST_LIFELINE)
     try:
         run.wait_for_line(r"^gen +3 ")
         hosts_command(cluster, "cut", "h3")
@@ -299,24 +321,27 @@ def test_a_host_cut_off_ends_the_run_within_the_silence_timeout_naming_it(cluste
     print("the run ended %.1f s after the cut; %s" % (took_s, run.error_lines()))
     assert status not in (None, 0), run.output()
     assert took_s < silence_s + 15, run.output()
-    named = [line for line in run.error_lines() if "rank 4 on host h3" in line]
+    named = [line for line in run.error_lines() if ("host h3" if mpi.open_mpi else "rank 4 on host h3") in line]
+    assert len(run.error_lines()) == 1, run.output()
     assert named and re.search(r"generation [0-9]+ is saved in", named[0]), run.output()
     assert not any(sign in run.output() for sign in CRASH_SIGNS), run.output()
     assert not left, "left running on the hosts after the run: %s" % left
 
 
 @pytest.mark.slow
-def test_ctrl_c_during_a_partition_never_crashes_the_master(cluster, tmp_path):
+@pytest.mark.parametrize("family", MPI_FAMILIES)
+def test_ctrl_c_during_a_partition_never_crashes_the_master(cluster, tmp_path, family):
     """Ctrl-C (SIGINT to the launcher) with h3 cut off: the master saves and ends the run, 3 times out of 3,
     without a segfault, and nothing is left running once h3 is back. The TCP keepalive UCX asks for is made
     short, so MPI takes h3's rank for lost before the Ctrl-C (as it does after about 30 s by default)."""
-    fast_failure = {"UCX_TCP_KEEPIDLE": "1s", "UCX_TCP_KEEPINTVL": "1s", "UCX_TCP_KEEPCNT": "2"}
+    mpi = mpi_venv(family)
+    fast_failure = dict(FAST_LIFELINE, UCX_TCP_KEEPIDLE="1s", UCX_TCP_KEEPINTVL="1s", UCX_TCP_KEEPCNT="2")
     started_runs = 0
     for attempt in range(6):
         if started_runs == 3:
             break
         log_dir = tmp_path / ("try%d" % attempt)
-        run = on_the_cluster(cluster, log_dir, "--silence_timeout", 30, env=fast_failure)
+        run = on_the_cluster(mpi, cluster, log_dir, "--silence_timeout", 30, env=fast_failure)
         # Just after an earlier partition is mended, MPI's start across the hosts fails now and then ("Destination
         # is unreachable" in MPI_Init): that is no part of this test, which then starts the run again.
         if not run.wait_for_line(r"^gen +3 ", or_else_fail=False):
