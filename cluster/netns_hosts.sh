@@ -48,6 +48,10 @@ if [ "$action" = _host ]; then
     i=$1
     hostname "h$i"
     mount -t tmpfs -o size=512m,mode=1777 tmpfs /dev/shm
+    # A directory whose path every host shares and whose contents are its own, as a node's /tmp is on a cluster
+    # (/tmp itself stays shared: it stands for the cluster's shared file system). Slurm's PMIx keeps its
+    # per-node files there (cluster/slurm_check.sh: PMIxCliTmpDirBase), which would collide in one /tmp.
+    mount -t tmpfs -o size=64m,mode=1777 tmpfs "$dir/node_tmp"
     mount --bind "$dir/h$i/boot_id" /proc/sys/kernel/random/boot_id
     mount --bind "$dir/etc_hosts" /etc/hosts
     # `ip netns exec` gave this host a /sys of its own, without the machine's cgroup mounts; slurmd
@@ -143,7 +147,7 @@ EOF
     local j
     for i in $(seq 1 "$count"); do
         ns=$(host_ns "$i")
-        mkdir -p "$dir/h$i"
+        mkdir -p "$dir/h$i" "$dir/node_tmp"
         cat /proc/sys/kernel/random/uuid > "$dir/h$i/boot_id"
         ip netns add "$ns"
         ip netns exec "$ns" sysctl -qw net.ipv6.conf.all.disable_ipv6=1 net.ipv6.conf.default.disable_ipv6=1

@@ -10,7 +10,7 @@
 # --hosts the controller on h1 and a slurmd on every host, each in that host's namespaces. Then it
 # trains the same small run four ways and compares each history and final parameters with the plain
 # run's (`python train.py` on this machine), wall-clock columns aside:
-#   srun     srun --mpi=pmi2 -n 5 python train.py ARGS    Slurm starts every rank, PMI-2 joins them
+#   srun     srun --mpi=pmi2 -n 5 python train.py ARGS    Slurm starts every rank, PMI-2 joins them (pmix, PMIx, for Open MPI)
 #   sbatch   sbatch cluster/train.sbatch ARGS             a batch job running that srun
 #   alloc    sbatch -n 5 --wrap "python train.py ARGS"    train.py's own mpiexec inside an allocation
 #                                                         (Hydra starts its proxies with srun)
@@ -28,6 +28,9 @@ python=${PYTHON:-$repo/.venv/bin/python}
 args=(cartpole_swingup -o pepg -n 4 -t 2 --generations 3 -e 1 --eval_steps 2 --eval_episodes 2)
 run=cartpole_swingup.pepg.1.8
 ranks=5
+# The srun plugin that gives this python's MPI its PMI: pmi2 for MPICH, pmix for Open MPI (mpi/launch.py).
+plugin=$(cd "$repo" && "$python" -c 'import mpi.launch; print(mpi.launch.srun_mpi_plugin())') \
+    || cannot "$python cannot load mpi4py"
 
 cannot() { echo "slurm_check: cannot run here: $*" >&2; exit 3; }
 fail() { echo "slurm_check: FAILED: $*" >&2; exit 1; }
@@ -107,6 +110,9 @@ SlurmdParameters=config_overrides
 $node_line
 PartitionName=check Nodes=ALL Default=YES MaxTime=INFINITE State=UP OverSubscribe=FORCE
 EOF
+# Slurm's PMIx (srun --mpi=pmix) makes a directory of the same name on every node: on the namespace hosts, whose
+# /tmp is one, it goes where each host has its own (cluster/netns_hosts.sh: node_tmp).
+if [ -n "$cluster" ]; then echo "PMIxCliTmpDirBase=$cluster/node_tmp" > "$work/mpi.conf"; fi
 
 pid_files() { ls "$work"/slurmd.*.pid "$work/slurmctld.pid" 2>/dev/null || true; }
 stop_slurm() {
@@ -188,16 +194,18 @@ echo "plain: python train.py ${args[*]}"
 "$python" train.py "${args[@]}" --log_dir "$work/plain" > "$work/plain.out" 2>&1 || fail "plain run: $(tail -3 "$work/plain.out")"
 
 link_bytes() { if [ -n "$cluster" ]; then bash "$repo/cluster/netns_hosts.sh" bytes "$cluster"; fi; }
-echo "srun: srun --mpi=pmi2 -N $nodes -n $ranks python train.py ..."
+echo "srun: srun --mpi=$plugin -N $nodes -n $ranks python train.py ..."
 link_bytes > "$work/links.before"
 status=0
 # PMI_DEBUG=1: MPICH prints every PMI request it sends, so the longest can be measured.
-until_misread "$work/srun.out" timeout 120 "${head[@]}" srun --mpi=pmi2 --kill-on-bad-exit=1 -N "$nodes" -n "$ranks" \
+until_misread "$work/srun.out" timeout 120 "${head[@]}" srun --mpi=$plugin --kill-on-bad-exit=1 -N "$nodes" -n "$ranks" \
     --export=ALL,PMI_DEBUG=1 python train.py "${args[@]}" --log_dir "$work/srun" || status=$?
 [ "$status" = 10 ] && fail "srun run: $misread"
+grep -q "can not load PMIx library" "$work/srun.out" \
+    && cannot "Slurm's PMIx plugin (srun --mpi=pmix) cannot load libpmix.so: apt-get install libpmix-dev"
 [ "$status" = 0 ] || fail "srun run, exit $status: $(tail -n 5 "$work/srun.out")"
 longest=$(sed -n 's/^.*send to fd=[0-9]* pmi: \(cmd=.*\)$/\1/p' "$work/srun.out" | awk '{ n = length($0) + 1; if (n > m) m = n } END { print m + 0 }')
-echo "srun: the longest PMI request was $longest bytes (Slurm's pmi2 plugin reads 1024 at a time)"
+[ "$plugin" = pmi2 ] && echo "srun: the longest PMI request was $longest bytes (Slurm's pmi2 plugin reads 1024 at a time)"
 [ "$longest" -lt 1024 ] || fail "srun run: a PMI request of $longest bytes, longer than Slurm's read: $misread"
 if [ -n "$cluster" ]; then
     link_bytes | paste -d ' ' - "$work/links.before" |
@@ -215,9 +223,9 @@ echo "alloc: sbatch -N $nodes -n $ranks --wrap \"python train.py ...\""
 job=$(on 1 sbatch --parsable -N "$nodes" -n "$ranks" -o "$work/alloc.out" --wrap "python train.py ${args[*]} --log_dir $work/alloc")
 wait_for_job "$job"
 
-echo "lone task: srun --mpi=pmi2 -n 1 python train.py ... (must refuse)"
+echo "lone task: srun --mpi=$plugin -n 1 python train.py ... (must refuse)"
 status=0
-timeout 60 "${head[@]}" srun --mpi=pmi2 -n 1 python train.py "${args[@]}" --log_dir "$work/lone" > "$work/lone.out" 2>&1 || status=$?
+timeout 60 "${head[@]}" srun --mpi=$plugin -n 1 python train.py "${args[@]}" --log_dir "$work/lone" > "$work/lone.out" 2>&1 || status=$?
 [ "$status" = 2 ] && [ "$(grep -c '^error: ' "$work/lone.out")" = 1 ] \
     || fail "srun -n 1: exit $status, expected 2 and one error line: $(cat "$work/lone.out")"
 grep '^error: ' "$work/lone.out"

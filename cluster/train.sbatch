@@ -11,6 +11,8 @@
 #SBATCH --output=%x-%j.out
 set -euo pipefail
 cd "${SLURM_SUBMIT_DIR:-.}"
-# srun starts every rank on the allocation's nodes; --mpi=pmi2 gives them the PMI that the mpich
-# wheel's MPI joins them with (without it each task would be a job of its own).
-exec srun --mpi=pmi2 --kill-on-bad-exit=1 "${PYTHON:-python}" train.py "$@"
+# srun starts every rank on the allocation's nodes; --mpi gives them the PMI that their MPI joins them with
+# (without it each task would be a job of its own): pmi2 for MPICH, pmix for Open MPI.
+python=${PYTHON:-python}
+plugin=$("$python" -c 'import mpi.launch; print(mpi.launch.srun_mpi_plugin())')
+exec srun --mpi="$plugin" --kill-on-bad-exit=1 "$python" train.py "$@"

@@ -196,6 +196,13 @@ def placement_arguments(hostfile=None, library=None):
     return [option for option in launcher_options(library) if not (placed and option == "--oversubscribe")] + arguments
 
 
+def srun_mpi_plugin(library=None):
+    """The `srun --mpi=` plugin that gives the ranks of `library` (default: the one mpi4py loads) the PMI they join
+    with: PMI-2 for MPICH (and Intel MPI), PMIx for Open MPI, which speaks no other."""
+    library = mpi.rank.mpi_library() if library is None else library
+    return "pmix" if library is not None and library.family == "Open MPI" else "pmi2"
+
+
 def refuse_inside_a_slurm_step(num_ranks):
     """LaunchError in a Slurm job step (srun's tasks): there srun starts the ranks, and an mpiexec
     started from inside the step would wait for ever for CPUs the step itself holds."""
@@ -206,8 +213,8 @@ def refuse_inside_a_slurm_step(num_ranks):
         why = "srun started %s tasks that MPI did not join into one job (srun gave them no PMI)" % tasks
     else:
         why = "this is the only task of a Slurm job step, where it cannot start the other ranks"
-    raise LaunchError("%s: ask srun for every rank, `srun --mpi=pmi2 -n %d python train.py ...`, or submit "
-                      "`sbatch cluster/train.sbatch ...`" % (why, num_ranks))
+    raise LaunchError("%s: ask srun for every rank, `srun --mpi=%s -n %d python train.py ...`, or submit "
+                      "`sbatch cluster/train.sbatch ...`" % (why, srun_mpi_plugin(), num_ranks))
 
 
 def _process_command_line(pid):

@@ -32,8 +32,12 @@ def _first_number_in_environment(names):
 
 
 def launcher_world_size():
-    """The number of ranks an MPI launcher started this process among, or 0 outside MPI."""
-    return _first_number_in_environment(_WORLD_SIZE_VARIABLES) or 0
+    """The number of ranks an MPI launcher started this process among, or 0 outside MPI. srun's PMIx (`--mpi=pmix`)
+    names the rank but not the size: that is the job step's number of tasks."""
+    size = _first_number_in_environment(_WORLD_SIZE_VARIABLES)
+    if size is None and "PMIX_RANK" in os.environ:
+        size = _first_number_in_environment(("SLURM_STEP_NUM_TASKS", "SLURM_NTASKS"))
+    return size or 0
 
 
 def launcher_rank():

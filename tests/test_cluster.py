@@ -7,8 +7,6 @@ Needs root, `ip netns`, unshare/nsenter and openssh-server; skipped, with the re
 
 import os
 import subprocess
-import sys
-
 import pytest
 
 import mpi.launch
@@ -169,11 +167,12 @@ def test_hostfiles_mpiexec_would_choke_on_are_refused(tmp_path, text, fragment):
         mpi.launch.read_hostfile(str(tmp_path))
 
 
-def run_slurm_check(*arguments):
-    """cluster/slurm_check.sh's output; the test skips, with the script's reason, where Slurm cannot run."""
+def run_slurm_check(mpi, *arguments):
+    """cluster/slurm_check.sh's output under `mpi` (an MpiVenv); the test skips, with the script's reason, where
+    Slurm cannot run."""
     completed = subprocess.run(["bash", os.path.join(ROOT, "cluster", "slurm_check.sh")] + [str(a) for a in arguments],
                                cwd=ROOT, capture_output=True, text=True, timeout=200,
-                               env=dict(os.environ, PYTHON=sys.executable))
+                               env=dict(os.environ, PYTHON=mpi.python))
     if completed.returncode == 3:
         pytest.skip(completed.stderr.strip().splitlines()[-1])
     print(completed.stdout)
@@ -192,21 +191,28 @@ def slurm_layouts(output):
 
 
 @pytest.mark.slow
-def test_slurm_on_one_machine_trains_the_same_run(tmp_path):
-    """A private one-node Slurm: srun --mpi=pmi2, an sbatch script and train.py's own mpiexec inside an
-    allocation all give the plain run's history, and a lone srun task refuses in one line."""
-    output = run_slurm_check(tmp_path / "slurm")
+@pytest.mark.parametrize("family", MPI_FAMILIES)
+def test_slurm_on_one_machine_trains_the_same_run(tmp_path, family):
+    """A private one-node Slurm: srun --mpi=pmi2 (MPICH) or --mpi=pmix (Open MPI), an sbatch script and train.py's
+    own mpiexec inside an allocation all give the plain run's history, and a lone srun task refuses in one line."""
+    mpi = mpi_venv(family)
+    output = run_slurm_check(mpi, tmp_path / "slurm")
     assert set(slurm_layouts(output)) == {"srun", "sbatch", "alloc"}, output
     assert "error: this is the only task of a Slurm job step" in output
+    assert "srun --mpi=%s" % ("pmix" if mpi.open_mpi else "pmi2") in output, output
 
 
 @pytest.mark.slow
-def test_slurm_across_the_hosts_trains_the_same_run(cluster, tmp_path):
+@pytest.mark.parametrize("family", MPI_FAMILIES)
+def test_slurm_across_the_hosts_trains_the_same_run(cluster, tmp_path, family):
     """The same with a slurmd on each namespace host and the controller on h1: every mode puts ranks on all three
-    hosts, and MPI's bytes cross the h2-h3 link (where neither Slurm's nor Hydra's control traffic goes)."""
-    output = run_slurm_check("--hosts", cluster, tmp_path / "slurm")
+    hosts, and (MPICH) MPI's bytes cross the h2-h3 link (where neither Slurm's nor Hydra's control traffic goes)."""
+    mpi = mpi_venv(family)
+    output = run_slurm_check(mpi, "--hosts", cluster, tmp_path / "slurm")
     assert slurm_layouts(output) == {mode: RANKS_PER_HOST for mode in ("srun", "sbatch", "alloc")}, output
-    # Under Slurm MPICH runs over libfabric (mpi.rank.start_mpi), whose start-up moves about 4 kB between two
-    # workers' hosts, against UCX's 34 kB; an srun job that does not start MPI moves nothing across that link.
-    crossed = int(output.split("srun: h2-h3 link carried ")[1].split()[0])
-    assert crossed > 1024, output
+    if not mpi.open_mpi:
+        # Under Slurm MPICH runs over libfabric (mpi.rank.start_mpi), whose start-up moves about 4 kB between two
+        # workers' hosts, against UCX's 34 kB; an srun job that does not start MPI moves nothing across that link.
+        # (Open MPI's TCP transport joins two ranks only once they talk, and workers never talk to each other.)
+        crossed = int(output.split("srun: h2-h3 link carried ")[1].split()[0])
+        assert crossed > 1024, output
