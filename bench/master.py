@@ -9,8 +9,8 @@ ranks than cores can run and the CPU left over is the master's to use: what rank
 then its own cost, not a share lost to the rollouts.
 
 CPU section: for each worker count n, train.py runs `-n n -t 4` (population 4n) on
-SleepingSteps-v0 (20 steps of 2 ms an episode). Rank 0 is found in /proc (PMI_RANK=0 in its
-environment, this bench's --log_dir on its command line), and its CPU time (every thread's, in
+SleepingSteps-v0 (20 steps of 2 ms an episode). Rank 0 is found in /proc (PMI_RANK=0, or Open MPI's
+OMPI_COMM_WORLD_RANK=0, in its environment, this bench's --log_dir on its command line), and its CPU time (every thread's, in
 ns from /proc/PID/task/*/schedstat; utime+stime ticks where schedstat is missing) is read each
 time a generation's progress line reaches stdout, from generation --cpu_from to --cpu_to. The
 table gives the median of those per-generation differences (robust to another process's burst)
@@ -83,8 +83,9 @@ def parse_args():
     return args
 
 
-def train_command(game, optimizer, workers, generations, log_dir):
-    return [sys.executable, os.path.join(ROOT, "train.py"), game, "-o", optimizer, "-n", str(workers),
+def train_command(game, optimizer, workers, generations, log_dir, python=None):
+    """train.py's command for one run, run by `python` (default: this one; bench/mpis.py gives each MPI's)."""
+    return [python or sys.executable, os.path.join(ROOT, "train.py"), game, "-o", optimizer, "-n", str(workers),
             "-t", str(TRIALS), "--generations", str(generations), "--eval_steps", "0", "--log_dir", log_dir, "--fresh"]
 
 
@@ -136,7 +137,8 @@ def rank_pids(log_dir):
                 environment = stream.read().split(b"\0")
         except OSError:
             continue
-        ranks = [variable[len(b"PMI_RANK="):] for variable in environment if variable.startswith(b"PMI_RANK=")]
+        ranks = [variable.partition(b"=")[2] for variable in environment
+                 if variable.startswith((b"PMI_RANK=", b"OMPI_COMM_WORLD_RANK="))]
         if ranks and ranks[0].isdigit():
             found[int(ranks[0])] = int(entry)
     return found
@@ -228,9 +230,9 @@ def cpu_per_generation(samples, generations):
                              if g in samples and g - 1 in samples)
 
 
-def measure_cpu(args, workers, log_dir):
+def measure_cpu(args, workers, log_dir, python=None):
     """Per generation from cpu_from to cpu_to: rank 0's CPU s (median, mean), the wall s, the workers' CPU s."""
-    process = start_train(train_command(SLEEPING_GAME, args.optimizer, workers, args.cpu_generations, log_dir),
+    process = start_train(train_command(SLEEPING_GAME, args.optimizer, workers, args.cpu_generations, log_dir, python),
                           args.timeout)
     window = (args.cpu_from, args.cpu_to)
     samples, workers_cpu_s = follow(process, log_dir, workers + 1, range(args.cpu_from, args.cpu_to + 1), window,

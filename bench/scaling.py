@@ -28,8 +28,9 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def train(game, num_worker, num_worker_trial, generations, log_dir, extra=()):
-    command = [sys.executable, os.path.join(ROOT, "train.py"), game, "--recipe", "0", "-o", "cma", "-n", str(num_worker),
+def train(game, num_worker, num_worker_trial, generations, log_dir, extra=(), python=None):
+    """The columns of one run's history but generation 0; run by `python` (default: this one)."""
+    command = [python or sys.executable, os.path.join(ROOT, "train.py"), game, "--recipe", "0", "-o", "cma", "-n", str(num_worker),
                "-t", str(num_worker_trial), "--generations", str(generations), "--eval_steps", "1000000",
                "--log_dir", log_dir, "--fresh"] + list(extra)
     subprocess.run(command, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)

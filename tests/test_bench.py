@@ -12,7 +12,7 @@ import sys
 import pytest
 
 import es
-from conftest import ROOT
+from conftest import ROOT, mpi_venv
 
 
 def run_bench(script, *args, timeout=180):
@@ -115,3 +115,16 @@ def test_master_phases_names_where_rank_zeros_cpu_goes():
     assert {"ask", "conclude (tell)", "finish (results)", "poll", "finish_generation (files)"} <= set(phases)
     assert all(float(ms) >= 0 and float(calls) > 0 for ms, calls in phases.values())
     assert float(phases["conclude (tell)"][1]) == 1.0  # one update a generation
+
+
+@pytest.mark.slow
+def test_mpis_measures_both_mpis_and_their_ratio():
+    """bench/mpis.py at toy sizes: each measure under each MPI, then the ratio (needs the Open MPI venv)."""
+    open_mpi = mpi_venv("Open MPI")
+    output = run_bench("mpis.py", "--quick", "--pythons", mpi_venv("MPICH").python, open_mpi.python, timeout=240)
+    rows = re.findall(r"^(master cpu ms/gen, 2 workers|2-worker speed-up, \S+)\s+(MPICH \S+|Open MPI \S+|ratio 2nd / 1st)"
+                      r"\s+([0-9.]+)\s+[0-9.]+-[0-9.]+$", output, re.M)
+    assert [(measure.split(",")[0], mpi.split()[0]) for measure, mpi, _ in rows] == [
+        (measure, mpi) for measure in ("master cpu ms/gen", "2-worker speed-up") for mpi in ("MPICH", "Open", "ratio")
+    ], output
+    assert all(float(figure) > 0 for _, _, figure in rows), output

@@ -248,8 +248,13 @@ def kill_when(process, moment):
     process.wait(timeout=30)
 
 
+# Kills of the kill loop: half at random moments, half aimed at a save. 12 keep the test run short; the figures in
+# docs/results.md come from TRAIN_TEST_KILLS=20.
+KILLS = int(os.environ.get("TRAIN_TEST_KILLS", "12"))
+
+
 @pytest.mark.slow
-def test_twenty_kills_at_any_moment_and_mid_save_leave_every_file_whole_and_the_run_uninterrupted(tmp_path):
+def test_kills_at_any_moment_and_mid_save_leave_every_file_whole_and_the_run_uninterrupted(tmp_path):
     # 995 parameters under full CMA-ES: a 16 MB checkpoint, so a save takes long enough to be killed in.
     common = [GAME, "-o", "cma", "-n", "2", "-t", "4", "-e", "1", "--eval_steps", "5", "--eval_episodes", "2",
               "-s", "2", "--hidden", "142"]
@@ -258,7 +263,7 @@ def test_twenty_kills_at_any_moment_and_mid_save_leave_every_file_whole_and_the_
     log_dir.mkdir()
     random_state = random.Random(20)
     mid_save, left_over = 0, set()
-    for kill in range(20):  # a run with no end of its own, killed 20 times
+    for kill in range(KILLS):  # a run with no end of its own, killed KILLS times
         resume = ["--resume"] if (log_dir / (name + ".ckpt")).exists() else []
         process = start_detached(common + ["--generations", "1000000"] + resume, log_dir)
         # Once this start has saved a generation of its own (its second new row: the first one's save is done),
@@ -274,10 +279,11 @@ def test_twenty_kills_at_any_moment_and_mid_save_leave_every_file_whole_and_the_
         assert process.returncode == -signal.SIGKILL, process.stderr.read()
         wait_for_the_lock(log_dir, name)
         assert_every_file_whole(log_dir, name)
-    print("%d of the 10 kills aimed at a save landed inside it" % mid_save)  # shown by pytest -rP
-    assert mid_save >= 5  # of the 10 kills aimed at a save, these left its temporary file: they landed inside it
+    aimed = (KILLS + 1) // 2
+    print("%d of the %d kills aimed at a save landed inside it" % (mid_save, aimed))  # shown by pytest -rP
+    assert mid_save >= aimed / 2  # of the kills aimed at a save, these left its temporary file: they landed inside it
     saved = run_files.read_checkpoint(str(log_dir / (name + ".ckpt")))["rows"]["history"]
-    assert saved >= 10  # generations the kills let the run complete
+    assert saved >= KILLS // 2  # generations the kills let the run complete
     total = str(saved + 3)
     finished = run_train(common + ["--generations", total, "--resume"], log_dir)
     assert "completed %s generations" % total in finished.stdout
