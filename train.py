@@ -49,6 +49,8 @@ def main(argv=None):
     """The launcher (`python train.py ...`: start the ranks under mpiexec, and after a failure say which rank on
     which host died, what is saved and what continues; --restarts: continue by itself), or a rank."""
     argv = sys.argv[1:] if argv is None else list(argv)
+    if mpi.launch.spare_rank():  # the first rank of this bare Open MPI mpirun relaunches (mpi.launch)
+        return 0
     if not mpi.launch.needs_launch():
         return run_rank(argv)
     script = sys.argv[0] if sys.argv and os.path.basename(sys.argv[0]) == "train.py" else "train.py"

@@ -63,8 +63,35 @@ class LaunchError(RuntimeError):
 
 
 def needs_launch():
-    """True when this process must start the MPI job itself rather than take part in one."""
-    return launcher_world_size() <= 1
+    """True when this process must start the MPI job itself rather than take part in one: outside MPI, as the
+    only rank of an outer launch, or as the first rank of a bare Open MPI mpirun on one machine (see
+    bare_open_mpi_launch; its other ranks are spare_rank's)."""
+    return launcher_world_size() <= 1 or (bare_open_mpi_launch() and mpi.rank.launcher_rank() == 0)
+
+
+def spare_rank():
+    """True for a rank of a bare Open MPI mpirun on one machine other than its first: the first relaunches with the
+    ranks -n asks for, and this one has nothing to do (it ends before MPI starts, so Open MPI lets it go)."""
+    return bare_open_mpi_launch() and mpi.rank.launcher_rank() != 0
+
+
+# Options of Open MPI's mpirun that say how many ranks to start; without one it starts a rank per slot (a core).
+_RANK_COUNT_OPTIONS = ("n", "np", "c", "N", "npernode", "npersocket", "map-by")
+
+
+def bare_open_mpi_launch():
+    """True in a rank of an Open MPI mpirun given no rank count (`mpirun python train.py ...`), all of whose ranks
+    run on this host: Open MPI then starts a rank per core where Hydra starts one, and train.py relaunches with the
+    ranks that -n asks for, as under Hydra. Given hosts, a bare mpirun's ranks (a rank per slot) are used as given."""
+    size = os.environ.get("OMPI_COMM_WORLD_SIZE", "")
+    if not size.isdigit() or int(size) <= 1 or os.environ.get("OMPI_COMM_WORLD_LOCAL_SIZE") != size:
+        return False
+    command = _outer_mpiexec_command()
+    if command is None:
+        return False
+    options = _options_before_program(command[1:-1])
+    return not any(word.startswith("-") and word.lstrip("-").partition("=")[0] in _RANK_COUNT_OPTIONS
+                   for word in options)
 
 
 # How each MPI's mpiexec names itself in `mpiexec --version`.
@@ -189,7 +216,7 @@ def placement_arguments(hostfile=None, library=None):
     """
     if hostfile is not None:
         return launcher_options(library, hostfile_for(library, hostfile))
-    arguments = _outer_mpiexec_placement(library) if launcher_world_size() == 1 else []
+    arguments = _outer_mpiexec_placement(library) if launcher_world_size() == 1 or bare_open_mpi_launch() else []
     if not any(argument in ("-f", "-hosts") for argument in arguments) and os.environ.get("HYDRA_HOST_FILE"):
         read_hostfile(os.environ["HYDRA_HOST_FILE"])
     placed = any(argument in ("-f", "-hosts", "--hostfile", "--host") for argument in arguments)
@@ -233,23 +260,34 @@ def _parent_pid(pid):
         return 0
 
 
-def _outer_mpiexec_placement(library):
-    """For the only rank of an outer mpiexec: that mpiexec's placement options, read from its command line
-    when it is an ancestor of this process; [] when it was given none. LaunchError when it runs on another
-    host (the rank's parent is Hydra's proxy or Open MPI's daemon, but no mpiexec is among its ancestors)."""
-    pid, far_launcher = os.getppid(), None
+def _outer_mpiexec_command(far_launchers=None):
+    """The command line of the outer mpiexec among this process's ancestors, its pid appended as a last word;
+    None if there is none. The proxies or daemons met on the way go into `far_launchers`, as (name, command)."""
+    pid = os.getppid()
     for _ in range(16):
         if pid <= 1:
             break
         command = _process_command_line(pid)
         name = os.path.basename(command[0]) if command else ""
         if name in _MPIEXEC_NAMES:
-            return _placement_options(command[1:], "/proc/%d/cwd" % pid, library)
-        if name in ("hydra_pmi_proxy", "prted") and far_launcher is None:
-            far_launcher = _launcher_host(name, command)
+            return command + [str(pid)]
+        if name in ("hydra_pmi_proxy", "prted") and far_launchers is not None:
+            far_launchers.append((name, command))
         pid = _parent_pid(pid)
-    if far_launcher is None:
+    return None
+
+
+def _outer_mpiexec_placement(library):
+    """For the only rank of an outer mpiexec: that mpiexec's placement options, read from its command line
+    when it is an ancestor of this process; [] when it was given none. LaunchError when it runs on another
+    host (the rank's parent is Hydra's proxy or Open MPI's daemon, but no mpiexec is among its ancestors)."""
+    far_launchers = []
+    command = _outer_mpiexec_command(far_launchers)
+    if command is not None:
+        return _placement_options(command[1:-1], "/proc/%s/cwd" % command[-1], library)
+    if not far_launchers:
         return []  # another launcher (srun): relaunch here, as before
+    far_launcher = _launcher_host(*far_launchers[0])
     raise LaunchError(
         "this is the only rank of an mpirun on %s, and cannot see from %s which hosts it was given: start every "
         "rank with `mpirun --hostfile HOSTS -np N+1 python train.py ...`, or run `python train.py ... --hostfile "
@@ -271,13 +309,7 @@ def _placement_options(arguments, working_directory, library=None):
     (this process's own command line, or failing that the word naming this script), as `library`'s mpiexec takes
     them: its spelling of the hostfile (a copy in its syntax if need be, see hostfile_for) and of the host list,
     paths made absolute, the rest as given. Either MPI's options are read, `--name value` and `--name=value`."""
-    own = _process_command_line(os.getpid())
-    if own and len(arguments) > len(own) and arguments[-len(own):] == own:
-        options = arguments[:-len(own)]
-    else:
-        scripts = {"train.py", os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "train.py"}
-        ends = [index for index, word in enumerate(arguments) if os.path.basename(word) in scripts]
-        options = arguments[:ends[0]] if ends else arguments
+    options = _options_before_program(arguments)
     open_mpi = library is not None and library.family == "Open MPI"
     found, index = [], 0
     while index < len(options):
@@ -300,6 +332,17 @@ def _placement_options(arguments, working_directory, library=None):
                 values[0] = os.path.join(os.path.realpath(working_directory), values[0])
             found += [word.partition("=")[0]] + values
     return found
+
+
+def _options_before_program(arguments):
+    """An mpiexec's `arguments` before the program it starts: this process's own command line, or failing that
+    the word naming this script."""
+    own = _process_command_line(os.getpid())
+    if own and len(arguments) > len(own) and arguments[-len(own):] == own:
+        return arguments[:-len(own)]
+    scripts = {"train.py", os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "train.py"}
+    ends = [index for index, word in enumerate(arguments) if os.path.basename(word) in scripts]
+    return arguments[:ends[0]] if ends else arguments
 
 
 def forwarded_environment_options(library, environment):

@@ -3,6 +3,7 @@ the self-launch, `mpirun -np 3`, `mpirun -np 1` relaunching, --hostfile in eithe
 history the MPI of this venv gives for the same command."""
 
 import os
+import platform
 import signal
 import subprocess
 
@@ -39,21 +40,23 @@ def open_mpi_train(log_dir, *launcher_and_flags, extra=()):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["self-launch", "mpirun -np 3", "mpirun -np 1", "--hostfile host:N",
-                                  "--hostfile host slots=N"])
+@pytest.mark.parametrize("mode", ["self-launch", "mpirun -np 3", "mpirun -np 1", "bare mpirun", "--hostfile host:N"])
 def test_every_launch_mode_under_open_mpi_gives_the_same_history(reference, tmp_path, mode):
+    """On one host (tests/test_cluster.py runs them across hosts, and Open MPI's own hostfile syntax): a bare
+    mpirun, which under Open MPI starts a rank a core, relaunches with -n's ranks as under Hydra."""
     root = ["--allow-run-as-root"] if os.geteuid() == 0 else []
     launcher, extra = {
         "self-launch": ((), ()),
         "mpirun -np 3": ((MPIRUN, "--oversubscribe", "--bind-to", "none", *root, "-np", "3"), ()),
         "mpirun -np 1": ((MPIRUN, *root, "-np", "1"), ()),
+        "bare mpirun": ((MPIRUN, *root), ()),
         "--hostfile host:N": ((), ("--hostfile", "hosts")),
-        "--hostfile host slots=N": ((), ("--hostfile", "hosts")),
     }[mode]
     (tmp_path / "hosts").write_text("localhost:3\n" if mode.endswith("host:N") else "localhost slots=3\n")
     extra = tuple(str(tmp_path / "hosts") if argument == "hosts" else argument for argument in extra)
     completed = open_mpi_train(tmp_path, *launcher, extra=extra)
-    assert "MPI: Open MPI 5." in completed.stdout and "ranks per host: " in completed.stdout, completed.stdout
+    assert "MPI: Open MPI 5." in completed.stdout, completed.stdout
+    assert "ranks per host: %s 3" % platform.node() in completed.stdout.splitlines(), completed.stdout
     assert comparable(load(tmp_path, NAME, ".hist.json")) == comparable(load(reference, NAME, ".hist.json"))
     assert load(tmp_path, NAME, ".json")["params"] == load(reference, NAME, ".json")["params"]
 
