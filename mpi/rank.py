@@ -22,6 +22,17 @@ LATER_STOP_SIGNAL = signal.SIGUSR1
 STOP_SIGNALS = cli.STOP_SIGNALS + (LATER_STOP_SIGNAL,)
 
 
+def stop_signal_text(signum):
+    """`signal 2 (SIGINT)`: a stop signal as a run's last line names it; SIGUSR1 is the stop the launcher passed on
+    (a second Ctrl-C under any MPI, every one under Open MPI's mpiexec, which would end the ranks on SIGINT)."""
+    if signum == LATER_STOP_SIGNAL:
+        return "signal %d (SIGUSR1, the launcher's stop)" % signum
+    try:
+        return "signal %d (%s)" % (signum, signal.Signals(signum).name)
+    except ValueError:
+        return "signal %d" % signum
+
+
 def _first_number_in_environment(names):
     """The value of the first of `names` set to a whole number in the environment, else None."""
     for name in names:

@@ -43,8 +43,8 @@ def test_traffic_per_generation_does_not_grow_with_the_network():
 
 @pytest.mark.slow
 def test_scaling_prints_both_layouts():
-    rows = table_rows(run_bench("scaling.py", "--games", "bullet_racecar", "--generations", "2",
-                                "--population", "4"), r"bullet_racecar\s")
+    rows = table_rows(run_bench("scaling.py", "--games", "cartpole_swingup", "--generations", "2",
+                                "--population", "4"), r"cartpole_swingup\s")
     assert [row[1] for row in rows] == ["1", "2"]
     assert all(float(row[2]) > 0 for row in rows)
 

@@ -191,11 +191,10 @@ def slurm_layouts(output):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("family", MPI_FAMILIES)
-def test_slurm_on_one_machine_trains_the_same_run(tmp_path, family):
-    """A private one-node Slurm: srun --mpi=pmi2 (MPICH) or --mpi=pmix (Open MPI), an sbatch script and train.py's
-    own mpiexec inside an allocation all give the plain run's history, and a lone srun task refuses in one line."""
-    mpi = mpi_venv(family)
+def test_slurm_on_one_machine_trains_the_same_run(tmp_path):
+    """A private one-node Slurm: srun --mpi=pmi2, an sbatch script and train.py's own mpiexec inside an allocation
+    all give the plain run's history, and a lone srun task refuses in one line (Open MPI's: across the hosts)."""
+    mpi = mpi_venv("MPICH")
     output = run_slurm_check(mpi, tmp_path / "slurm")
     assert set(slurm_layouts(output)) == {"srun", "sbatch", "alloc"}, output
     assert "error: this is the only task of a Slurm job step" in output
@@ -210,6 +209,8 @@ def test_slurm_across_the_hosts_trains_the_same_run(cluster, tmp_path, family):
     mpi = mpi_venv(family)
     output = run_slurm_check(mpi, "--hosts", cluster, tmp_path / "slurm")
     assert slurm_layouts(output) == {mode: RANKS_PER_HOST for mode in ("srun", "sbatch", "alloc")}, output
+    assert "srun --mpi=%s" % ("pmix" if mpi.open_mpi else "pmi2") in output, output
+    assert "error: this is the only task of a Slurm job step" in output
     if not mpi.open_mpi:
         # Under Slurm MPICH runs over libfabric (mpi.rank.start_mpi), whose start-up moves about 4 kB between two
         # workers' hosts, against UCX's 34 kB; an srun job that does not start MPI moves nothing across that link.

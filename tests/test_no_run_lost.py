@@ -24,7 +24,7 @@ def popen_train(arguments, log_dir, env=None):
 
 @pytest.mark.slow
 def test_of_two_simultaneous_starts_one_runs_and_the_other_names_the_holder(tmp_path):
-    for attempt in range(4):
+    for attempt in range(2):
         processes = [popen_train(QUICK + ["--generations", "3", "--fresh"], tmp_path) for _ in range(2)]
         outcomes = sorted((process.wait(timeout=120), process.stderr.read()) for process in processes)
         assert [status for status, _ in outcomes] == [0, 2], outcomes

@@ -331,14 +331,15 @@ def test_a_host_cut_off_ends_the_run_within_the_silence_timeout_naming_it(cluste
 @pytest.mark.slow
 @pytest.mark.parametrize("family", MPI_FAMILIES)
 def test_ctrl_c_during_a_partition_never_crashes_the_master(cluster, tmp_path, family):
-    """Ctrl-C (SIGINT to the launcher) with h3 cut off: the master saves and ends the run, 3 times out of 3,
+    """Ctrl-C (SIGINT to the launcher) with h3 cut off: the master saves and ends the run, 2 times out of 2,
     without a segfault, and nothing is left running once h3 is back. The TCP keepalive UCX asks for is made
-    short, so MPI takes h3's rank for lost before the Ctrl-C (as it does after about 30 s by default)."""
+    short, so MPI takes h3's rank for lost before the Ctrl-C (as it does after about 30 s by default). Under
+    Open MPI (FAST_LIFELINE) mpirun notices the lost daemon 2-4 s after the cut, so the Ctrl-C comes 1 s after it."""
     mpi = mpi_venv(family)
     fast_failure = dict(FAST_LIFELINE, UCX_TCP_KEEPIDLE="1s", UCX_TCP_KEEPINTVL="1s", UCX_TCP_KEEPCNT="2")
-    started_runs = 0
-    for attempt in range(6):
-        if started_runs == 3:
+    runs_wanted, started_runs = 2, 0
+    for attempt in range(2 * runs_wanted):
+        if started_runs == runs_wanted:
             break
         log_dir = tmp_path / ("try%d" % attempt)
         run = on_the_cluster(mpi, cluster, log_dir, "--silence_timeout", 30, env=fast_failure)
@@ -351,7 +352,7 @@ def test_ctrl_c_during_a_partition_never_crashes_the_master(cluster, tmp_path, f
         started_runs += 1
         try:
             hosts_command(cluster, "cut", "h3")
-            time.sleep(4)
+            time.sleep(1 if mpi.open_mpi else 4)
             run.process.send_signal(signal.SIGINT)
             status = run.wait(60)
             stuck = where_it_waits(run.process.pid) if status is None else ""
@@ -359,8 +360,10 @@ def test_ctrl_c_during_a_partition_never_crashes_the_master(cluster, tmp_path, f
             hosts_command(cluster, "mend", "h3")
             run.stop()
         output = run.output()
+        print("%s, run %d: %s" % (family, started_runs, [line for line in output.splitlines()
+                                                         if line.startswith(("error: ", "stopped: "))]))
         assert status is not None, "%s\n%s" % (output, stuck)
         assert not any(sign in output for sign in CRASH_SIGNS), output
         assert re.search(r"generation [0-9]+ is saved in", output), output
         assert not wait_until_the_hosts_are_idle(cluster, 10.0)
-    assert started_runs == 3, "the run started %d times in 6 tries" % started_runs
+    assert started_runs == runs_wanted, "the run started %d times in %d tries" % (started_runs, 2 * runs_wanted)

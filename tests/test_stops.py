@@ -63,7 +63,7 @@ def test_a_stop_in_the_first_generation_of_a_slow_env_is_answered_at_once(tmp_pa
     print("the stop took %.2f s after the signal" % took_s)
     assert took_s < STOP_BOUND_S, (took_s, stdout, stderr)
     assert process.returncode == 0 and stderr == "", stdout + stderr
-    assert "stopped: interrupted by signal 2 before any generation completed" in stdout
+    assert "stopped: interrupted by signal 2 (SIGINT) before any generation completed" in stdout
 
 
 def assert_one_error_line(completed_stderr, *fragments):

@@ -169,7 +169,7 @@ def run_generations(channel, settings, record, evolution, dispatcher, interrupte
             pending_summary = None
         results = dispatcher.finish(lambda: bool(interrupted))
         if results is None:
-            reason = "interrupted by signal %d" % interrupted[0]
+            reason = "interrupted by %s" % mpi.rank.stop_signal_text(interrupted[0])
             break
         results_done_at = time.monotonic()
         outcome = summarise(settings, results)
