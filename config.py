@@ -116,16 +116,18 @@ class Game:
         return sum(self.layer_param_counts)
 
     def starting_params(self, gain: float, rng):
-        """The numpy vector where a run's search starts: every hidden layer's weights drawn from N(0, gain^2 / its
-        inputs) by rng (a numpy Generator), the output layer, the biases and the noise log-stds at 0, so the first
-        policy acts as the zero vector does while its hidden units already respond to the input. gain 0: the zero
-        vector, estool's."""
+        """The numpy vector where a run's search starts. A network with hidden layers starts as a random network:
+        every layer's weights, the output layer's too, drawn from N(0, gain^2 / its inputs) by rng (a numpy
+        Generator), layer by layer from the first; the biases and the noise log-stds at 0. The output layer is drawn
+        as well because at 0 it hides the hidden layers: a perturbation of their weights would not move the actions
+        to first order, so their part of pepg's step would be noise alone (bench/hidden_stall.py; issue 26). A
+        linear policy has no hidden layer and starts at 0 for any gain. gain 0: the zero vector, estool's."""
         import numpy as np  # as game_from_env_id does: listing the games (python config.py) needs no numpy
 
         params = np.zeros(self.param_count)
-        if gain:
+        if gain and len(self.layer_shapes) > 1:
             layer_starts = np.cumsum((0,) + self.layer_param_counts)
-            for (inputs, outputs), start in zip(self.layer_shapes[:-1], layer_starts):
+            for (inputs, outputs), start in zip(self.layer_shapes, layer_starts):
                 weights = rng.standard_normal(inputs * outputs)
                 params[start:start + inputs * outputs] = weights * (gain / math.sqrt(inputs))
         return params

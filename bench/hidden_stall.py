@@ -12,7 +12,8 @@ with the normalization of --normalization FILE.json (or raw observations). Print
 - over the states of that episode: the share of action values beyond the env's clip at |a| = 1, the rms
   hidden pre-activation and the share of hidden units with |pre-activation| > 2 (tanh's flat part);
 - per layer (and for every parameter at once): the rms change of the action vector, over those states, when
-  that layer's parameters alone move by N(0, sigma^2) each: how much each layer's noise moves the policy;
+  that layer's parameters alone move by N(0, sigma^2) each: how much each layer's noise moves the policy
+  (--hidden_sigma: the hidden layers' parameters move by that sigma instead, here and below);
 - for the population of 2 x pairs mirrored candidates (every parameter perturbed, as pepg samples them):
   the spread of their training fitness and of their episode lengths, and how many pairs differ at all;
 - the mean's own fitness spread over as many episode seeds (the noise the candidates' own seeds add);
@@ -75,6 +76,7 @@ def main(argv=None):
     parser.add_argument("--init_gain", type=float, default=0.0)
     parser.add_argument("--normalization", help="a file whose observation normalization the start is shown")
     parser.add_argument("--sigma", type=float, default=0.04)
+    parser.add_argument("--hidden_sigma", type=float, help="the hidden layers' sigma (default: --sigma)")
     parser.add_argument("--pairs", type=int, default=32)
     parser.add_argument("--draws", type=int, default=20, help="perturbations per layer for the action changes")
     parser.add_argument("--seed", type=int, default=0)
@@ -118,13 +120,18 @@ def main(argv=None):
 
     rng = np.random.default_rng(12345)
     slices = layer_slices(game)
+    sigmas = np.full(params.size, args.sigma)  # each parameter's sigma, as pepg keeps one per parameter
+    if args.hidden_sigma is not None:
+        sigmas[:slices[-1].start] = args.hidden_sigma
     names = ["hidden %d" % (i + 1) for i in range(len(slices) - 1)] + ["output"]
-    print("action change (rms over the episode's states of |a(p + d) - a(p)|) for d ~ N(0, %g^2) on:" % args.sigma)
+    shown = "%g" % args.sigma if args.hidden_sigma is None else "%g (hidden layers %g)" % (args.sigma, args.hidden_sigma)
+    print("action change (rms over the episode's states of |a(p + d) - a(p)|) for d ~ N(0, sigma^2), sigma %s, on:"
+          % shown)
     for name, part in list(zip(names, slices)) + [("every parameter", slice(None))]:
         changes = []
         for _ in range(args.draws):
             moved = params.copy()
-            moved[part] += rng.standard_normal(moved[part].shape) * args.sigma
+            moved[part] += rng.standard_normal(moved[part].shape) * sigmas[part]
             policy.set_model_params(moved)
             changes.append(np.sqrt(np.mean(np.sum((policy.forward(states, t, deterministic=True) - outputs) ** 2,
                                                   axis=1))))
@@ -132,7 +139,7 @@ def main(argv=None):
         print("  %-16s (%4d parameters): %.4f" % (name, count, float(np.mean(changes))))
 
     fitnesses, lengths = [], []
-    noise = rng.standard_normal((args.pairs, params.size)) * args.sigma
+    noise = rng.standard_normal((args.pairs, params.size)) * sigmas
     for sign in (1, -1):
         for row in noise:
             policy.set_model_params(params + sign * row)
@@ -141,9 +148,9 @@ def main(argv=None):
             lengths.append(n)
     fitnesses, lengths = np.array(fitnesses), np.array(lengths)
     differences = np.abs(fitnesses[:args.pairs] - fitnesses[args.pairs:])
-    print("population of %d (sigma %g on every parameter), one episode each: fitness mean %.2f std %.2f "
+    print("population of %d (sigma %s, every parameter perturbed), one episode each: fitness mean %.2f std %.2f "
           "(min %.2f max %.2f); steps mean %.1f std %.1f; |f+ - f-| median %.3f, pairs that differ by > 0.01: %d"
-          % (fitnesses.size, args.sigma, fitnesses.mean(), fitnesses.std(), fitnesses.min(), fitnesses.max(),
+          % (fitnesses.size, shown, fitnesses.mean(), fitnesses.std(), fitnesses.min(), fitnesses.max(),
              lengths.mean(), lengths.std(), float(np.median(differences)), int(np.sum(differences > 0.01))))
 
     # The step pepg takes from such populations (ranks centred in [-0.5, 0.5], each candidate its own
@@ -157,7 +164,7 @@ def main(argv=None):
     import es
     estimates = []
     for estimate in range(args.estimates):
-        noise = rng.standard_normal((args.pairs, params.size)) * args.sigma
+        noise = rng.standard_normal((args.pairs, params.size)) * sigmas
         scores = []
         for sign in (1, -1):
             for index, row in enumerate(noise):

@@ -340,7 +340,7 @@ def test_top_directions_and_a_fixed_sigma_keep_one_history_for_every_layout_and_
         load(tmp_path / "resumed", HOPPER_RUN, ".json")["params"]
 
 
-def test_a_random_start_draws_the_hidden_weights_only_and_from_the_run_seed_alone():
+def test_a_random_start_draws_every_layers_weights_and_from_the_run_seed_alone():
     game = config.with_network(config.get_game(HOPPER), (8, 4))
     assert not game.starting_params(0.0, np.random.default_rng(0)).any()  # estool's zero start
     start = game.starting_params(2.0, np.random.default_rng(5))
@@ -348,17 +348,30 @@ def test_a_random_start_draws_the_hidden_weights_only_and_from_the_run_seed_alon
     policy = model.make_model(game)
     policy.set_model_params(start)
     (first, first_bias, _, _), (second, second_bias, _, _), (last, last_bias, _, _) = policy.layers
-    assert first.shape == (16, 8) and second.shape == (8, 4)
-    assert first.all() and second.all() and not (first_bias.any() or second_bias.any() or last.any() or last_bias.any())
+    assert first.shape == (16, 8) and second.shape == (8, 4) and last.shape == (4, 3)
+    assert first.all() and second.all() and last.all() and not (first_bias.any() or second_bias.any() or
+                                                                 last_bias.any())
     assert abs(first.std() * np.sqrt(16) / 2.0 - 1) < 0.25 and abs(second.std() * np.sqrt(8) / 2.0 - 1) < 0.5
-    # The first policy acts as the zero vector does; a linear policy has nothing to draw.
-    assert not policy.forward(np.ones((3, 15)), 0).any()
+    assert abs(last.std() * np.sqrt(4) / 2.0 - 1) < 0.6
+    # Drawn layer by layer from the first: the hidden weights are the draws of a start with the output at 0.
+    rng = np.random.default_rng(5)
+    assert np.array_equal(first.ravel(), rng.standard_normal(16 * 8) * (2.0 / np.sqrt(16)))
+    # The output layer is not at 0, so the first policy acts, and a change of a hidden weight moves its actions.
+    states = np.random.default_rng(0).standard_normal((3, 15))
+    actions = policy.forward(states, 0)
+    assert actions.any()
+    moved = start.copy()
+    moved[0] += 0.1
+    policy.set_model_params(moved)
+    assert not np.array_equal(policy.forward(states, 0), actions)
+    # A linear policy has nothing to draw.
     assert not config.with_network(config.get_game(HOPPER), ()).starting_params(1.0, np.random.default_rng(5)).any()
-    # estool's hopper network (75, 15) evolves its output noise: that log-std starts at 0 with the output layer.
+    # estool's hopper network (75, 15) evolves its output noise: that log-std starts at 0 with the biases.
     estool = config.get_game(HOPPER)
     assert estool.layer_is_noisy(2) and estool.param_count == 16 * 75 + 75 + 75 * 15 + 15 + 15 * 3 + 3 + 3
     drawn = estool.starting_params(1.0, np.random.default_rng(1))
-    assert np.count_nonzero(drawn) == 16 * 75 + 75 * 15 and not drawn[16 * 75:16 * 75 + 75].any()
+    assert np.count_nonzero(drawn) == 16 * 75 + 75 * 15 + 15 * 3 and not drawn[16 * 75:16 * 75 + 75].any()
+    assert not drawn[-6:].any()  # the output biases and noise log-stds
 
 
 @pytest.mark.slow
@@ -382,7 +395,7 @@ def test_a_random_start_keeps_one_history_for_every_layout_and_across_a_resume(t
     other_seed = training.evolution.new_evolution(settings, training.settings.game_of(settings)).optimizer.current_param()
     settings = training.settings.parse_settings(hidden + ["-n", "2", "-t", "4"])
     this_seed = training.evolution.new_evolution(settings, training.settings.game_of(settings)).optimizer.current_param()
-    assert np.count_nonzero(this_seed) == np.count_nonzero(other_seed) == 16 * 4  # the output layer starts at 0
+    assert np.count_nonzero(this_seed) == np.count_nonzero(other_seed) == 16 * 4 + 4 * 3  # every layer's weights
     assert not np.array_equal(this_seed, other_seed)
 
 

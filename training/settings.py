@@ -58,9 +58,9 @@ class Settings:
     sigma_decay: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "per-generation sigma decay (openes, pepg, ga); optimizer default if unset"})
     init_gain: float = dataclasses.field(default=0.0, metadata={
-        "help": "start the search with every hidden layer's weights at random, N(0, GAIN^2 / its inputs), drawn from "
-                "the run seed (as OpenAI's ES starts its networks), the output layer and biases at 0; 0: every "
-                "parameter at 0, as estool (a linear policy has no hidden layer, so nothing changes)"})
+        "help": "start a network with hidden layers as a random network: every layer's weights, the output "
+                "layer's too, at N(0, GAIN^2 / its inputs), drawn from the run seed, the biases at 0; 0: every "
+                "parameter at 0, as estool (a linear policy starts at 0 whatever the gain)"})
     weight_decay: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "L2 pull toward zero on the fitness; optimizer default if unset"})
     hidden: Optional[str] = dataclasses.field(default=None, metadata={
