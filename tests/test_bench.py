@@ -128,3 +128,11 @@ def test_mpis_measures_both_mpis_and_their_ratio():
         (measure, mpi) for measure in ("master cpu ms/gen", "2-worker speed-up") for mpi in ("MPICH", "Open", "ratio")
     ], output
     assert all(float(figure) > 0 for _, _, figure in rows), output
+
+
+def test_hidden_stall_shows_each_layers_share_of_the_step():
+    output = run_bench("hidden_stall.py", "cartpole_swingup", "--hidden", "4", "--init_gain", "1", "--pairs", "2",
+                       "--draws", "2", "--estimates", "2", timeout=60)
+    assert "pepg's step from 2 independent populations" in output, output
+    shares = [float(share) for share in re.findall(r"share of the step's squared length ([0-9.]+)", output)]
+    assert len(shares) == 2 and abs(sum(shares) - 1) < 0.01, output
