@@ -44,8 +44,8 @@ def parse_args():
     parser.add_argument("--quick", action="store_true", help="toy sizes: 2 workers, 1 repeat, a few generations")
     args = parser.parse_args()
     if args.quick:
-        args.repeats, args.workers, args.cpu_generations, args.cpu_from, args.cpu_to = 1, [2], 8, 2, 6
-        args.game, args.generations, args.population = "cartpole_swingup", 3, 4
+        args.repeats, args.workers, args.cpu_generations, args.cpu_from, args.cpu_to = 1, [2], 6, 2, 5
+        args.game, args.generations, args.population = "cartpole_swingup", 2, 4
     # What bench/master.py's measure_cpu reads of its own arguments.
     args.optimizer, args.timeout, args.own_core = "pepg", 1800, False
     return args

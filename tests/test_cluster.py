@@ -11,8 +11,8 @@ import pytest
 
 import mpi.launch
 import mpi.rank
-from conftest import (MPI_FAMILIES, NETNS_HOSTS, ROOT, MpiVenv, assert_one_line_usage_error, comparable, load, mpi_venv,
-                      namespace_cluster, run_train, script_command)
+from conftest import (MPI_FAMILIES, NETNS_HOSTS, ROOT, MpiVenv, assert_one_line_usage_error, comparable, load,
+                      missing_for_a_cluster, mpi_venv, namespace_cluster, run_train, script_command)
 
 ARGS = ["cartpole_swingup", "-o", "pepg", "-n", "4", "-t", "2", "--generations", "3", "-e", "1",
         "--eval_steps", "2", "--eval_episodes", "2"]
@@ -193,7 +193,11 @@ def slurm_layouts(output):
 @pytest.mark.slow
 def test_slurm_on_one_machine_trains_the_same_run(tmp_path):
     """A private one-node Slurm: srun --mpi=pmi2, an sbatch script and train.py's own mpiexec inside an allocation
-    all give the plain run's history, and a lone srun task refuses in one line (Open MPI's: across the hosts)."""
+    all give the plain run's history, and a lone srun task refuses in one line. Where the namespace hosts can be
+    built, the test below runs all this on three hosts, under both MPIs, and this one is not needed."""
+    if missing_for_a_cluster() is None:
+        pytest.skip("the namespace hosts can be built here: test_slurm_across_the_hosts_trains_the_same_run runs "
+                    "these Slurm modes on them")
     mpi = mpi_venv("MPICH")
     output = run_slurm_check(mpi, tmp_path / "slurm")
     assert set(slurm_layouts(output)) == {"srun", "sbatch", "alloc"}, output

@@ -10,6 +10,8 @@ import subprocess
 
 import pytest
 
+import mpi.launch
+import mpi.rank
 from conftest import OPEN_MPI_VENV, ROOT, comparable, load, mpi_venv, run_train, wait_for_line
 
 PYTHON = os.path.join(OPEN_MPI_VENV, "bin", "python")
@@ -28,30 +30,23 @@ def reference(tmp_path_factory):
     return log_dir
 
 
-def open_mpi_train(log_dir, *launcher_and_flags, extra=()):
+def open_mpi_train(log_dir, *launcher_and_flags):
     """train.py run by the Open MPI venv's python, under `launcher_and_flags` (nothing: it launches itself)."""
-    command = list(launcher_and_flags) + [PYTHON, os.path.join(ROOT, "train.py")] + RUN + list(extra) + [
-        "--log_dir", str(log_dir)]
+    command = list(launcher_and_flags) + [PYTHON, os.path.join(ROOT, "train.py")] + RUN + ["--log_dir", str(log_dir)]
     completed = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert completed.returncode == 0, completed.stdout + completed.stderr
     return completed
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["self-launch", "bare mpirun", "--hostfile host:N"])
+@pytest.mark.parametrize("mode", ["self-launch", "bare mpirun"])
 def test_every_launch_mode_under_open_mpi_gives_the_same_history(reference, tmp_path, mode):
-    """On one host: the self-launch, a bare mpirun (which under Open MPI starts a rank a core, and relaunches
-    with -n's ranks as under Hydra) and a hostfile in MPICH's syntax. tests/test_cluster.py runs the self-launch,
-    `mpirun -np N` and `mpirun -np 1` across hosts, with Open MPI's own hostfile syntax."""
+    """On one host: the self-launch and a bare mpirun (which under Open MPI starts a rank a core, and relaunches
+    with -n's ranks as under Hydra). tests/test_cluster.py runs the self-launch, `mpirun -np N` and `mpirun -np 1`
+    across hosts, with Open MPI's own hostfile syntax; the test below, a hostfile in MPICH's."""
     root = ["--allow-run-as-root"] if os.geteuid() == 0 else []
-    launcher, extra = {
-        "self-launch": ((), ()),
-        "bare mpirun": ((MPIRUN, *root), ()),
-        "--hostfile host:N": ((), ("--hostfile", "hosts")),
-    }[mode]
-    (tmp_path / "hosts").write_text("localhost:3\n" if mode.endswith("host:N") else "localhost slots=3\n")
-    extra = tuple(str(tmp_path / "hosts") if argument == "hosts" else argument for argument in extra)
-    completed = open_mpi_train(tmp_path, *launcher, extra=extra)
+    launcher = {"self-launch": (), "bare mpirun": (MPIRUN, *root)}[mode]
+    completed = open_mpi_train(tmp_path, *launcher)
     assert "MPI: Open MPI 5." in completed.stdout, completed.stdout
     assert "ranks per host: %s 3" % platform.node() in completed.stdout.splitlines(), completed.stdout
     assert comparable(load(tmp_path, NAME, ".hist.json")) == comparable(load(reference, NAME, ".hist.json"))
@@ -66,6 +61,21 @@ def test_a_failed_worker_under_open_mpi_is_one_line_on_stderr(reference, tmp_pat
     assert completed.returncode == 1
     assert completed.stderr.startswith("error: rank ") and len(completed.stderr.strip().splitlines()) == 1, \
         completed.stderr
+
+
+def test_a_hostfile_in_either_syntax_reaches_each_mpiexec_in_its_own(tmp_path):
+    """`h1:2` lines become `h1 slots=2` for Open MPI's mpiexec and the other way round; a file already in that
+    MPI's syntax, or of bare hosts, is passed as it is."""
+    open_mpi, mpich = mpi.rank.MpiLibrary("Open MPI", "5.0.11"), mpi.rank.MpiLibrary("MPICH", "5.0.2")
+    (tmp_path / "colons").write_text("h1:2\nh2\n# a comment\nh3:1\n")
+    (tmp_path / "slots").write_text("h1 slots=2\nh2\nh3 slots=1\n")
+    (tmp_path / "bare").write_text("h1\nh2\n")
+    for library, given, expected in ((open_mpi, "colons", "h1 slots=2\nh2\nh3 slots=1\n"),
+                                     (mpich, "slots", "h1:2\nh2\nh3:1\n")):
+        with open(mpi.launch.hostfile_for(library, str(tmp_path / given))) as stream:
+            assert stream.read() == expected
+    for library, given in ((open_mpi, "slots"), (mpich, "colons"), (open_mpi, "bare"), (mpich, "bare")):
+        assert mpi.launch.hostfile_for(library, str(tmp_path / given)) == str(tmp_path / given)
 
 
 def test_requirements_for_open_mpi_differ_from_requirements_txt_in_the_mpi_wheel_only():
