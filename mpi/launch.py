@@ -418,6 +418,9 @@ class LaunchOutcome:
         return "rank %d on host %s died%s; pid %d there" % (rank, host, how, pid)
 
 
+# Terminal control sequences (cursor moves, erasing) at the start of a line, as sinks.REDRAW_LINE writes them.
+_TERMINAL_CONTROLS = re.compile(r"^(?:\x1b\[[0-9;]*[A-Za-z])+")
+
 # How long mpiexec may take to end the job once a rank or the MPI has said it ends (a rank's `error: ` or `stopped: `
 # line, an MPI's abort notice): both MPIs end it in under a second, but Open MPI's waits for ever for the daemon of a
 # host that a partition cut off, so the launcher then ends mpiexec itself.
@@ -664,13 +667,15 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
         if ready:
             stops.rank_ready(int(ready.group("rank")))
             return True
-        if line.startswith("stopped: "):
+        # As a terminal shows it: a progress line redrawn in place leaves its cursor moves at the line's start.
+        shown = _TERMINAL_CONTROLS.sub("", line).rsplit("\r", 1)[-1]
+        if shown.startswith("stopped: "):
             outcome.stop_said = True
         gone = rank_gone(line)
         if gone:
             outcome.gone.append(gone)
             return True
-        if line.startswith("error: "):
+        if shown.startswith("error: "):
             outcome.errors.append(line)
             if not outcome.gone:
                 outcome.error_first = True
