@@ -289,8 +289,7 @@ def legacy_checkpoint_path(log_dir, name):
 def legacy_refusal(path):
     """Why a checkpoint of the old pickle format is not read, and what to do."""
     return ("%s is a checkpoint in train.py's old pickle format, which can run code when read, so it is not read: "
-            "if you wrote it yourself, convert it with `python legacy_checkpoint.py %s` (that trusts the file), else "
-            "start over with --fresh" % (path, path))
+            "start over with --fresh (the run's .json files still replay with model.py)" % path)
 
 
 def checkpoint_chunks(document):

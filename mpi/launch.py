@@ -393,7 +393,6 @@ class LaunchOutcome:
     stop_said: bool = False  # a rank printed a `stopped: ` line (the master, or rank 0 while starting)
     mpi_ending_seen: bool = False  # a block of the MPI library's own account of the job's end came (and was hidden)
     lost_host: str = ""  # the host whose daemon Open MPI lost (a partition or a lost node), as its notice names it
-    mpiexec_ended: bool = False  # mpiexec still ran ENDING_GRACE_S after the job's end was said: the launcher ended it
 
     def ending_said(self):
         """True once a rank, a watcher or the MPI library has said the job ends: the MPI's chatter about it is
@@ -716,7 +715,6 @@ def run_under_mpiexec(num_ranks, command, hostfile=None, outcome=None):
                     ending_said_at = time.monotonic()
                 if ending_said_at is not None and time.monotonic() - ending_said_at > ENDING_GRACE_S:
                     outcome.status = _end_mpiexec(child)
-                    outcome.mpiexec_ended = True
                     break
             except InterruptedError:
                 continue

@@ -50,11 +50,12 @@ class MpiVenv:
     def mpirun(self, *options):
         """This venv's `mpirun options...`, with what Open MPI needs here (root; ranks beyond the cores when no
         hostfile is among `options`)."""
-        extra = []
-        if self.open_mpi:
-            extra += ["--bind-to", "none"] + (["--allow-run-as-root"] if os.geteuid() == 0 else [])
-            if not any(option in ("--hostfile", "--host") for option in options):
-                extra.append("--oversubscribe")
+        import mpi.launch
+        import mpi.rank
+
+        placed = any(option in ("-f", "--hostfile", "--host") for option in options)
+        extra = [option for option in mpi.launch.launcher_options(mpi.rank.MpiLibrary(self.family))
+                 if not (placed and option == "--oversubscribe")]
         return [os.path.join(os.path.dirname(self.python), "mpirun")] + extra + [str(word) for word in options]
 
     def cluster_environment(self, cluster):

@@ -10,17 +10,15 @@ import json
 import os
 import pickle
 import random
+import re
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
 
 import run_files
 from conftest import ROOT, assert_one_line_usage_error, comparable, descendants, load, run_train, train_command
-import training.evolution
-import training.settings
 
 GAME = "cartpole_swingup"
 QUICK = [GAME, "-n", "2", "-t", "4", "-e", "1", "--eval_episodes", "2", "--sigma_init", "0.5"]
@@ -79,7 +77,7 @@ def test_a_pickle_that_runs_a_command_is_refused_everywhere_and_runs_nothing(tmp
                 if os.path.exists(tmp_path / stale):
                     os.unlink(tmp_path / stale)
             completed = resume_with(tmp_path, data, log_dir, file_name)
-            assert_refused_before_any_rank(completed, "old pickle format", "legacy_checkpoint.py", "--fresh")
+            assert_refused_before_any_rank(completed, "old pickle format", "not read", "--fresh")
             assert not victim.exists(), (case, file_name)
     # A new start beside an old checkpoint is refused too, naming it.
     completed = run_train(QUICK + ["--generations", "4"], tmp_path, expect_status=None, timeout=60)
@@ -88,13 +86,23 @@ def test_a_pickle_that_runs_a_command_is_refused_everywhere_and_runs_nothing(tmp
 
 def test_no_reader_of_train_model_or_plot_progress_imports_pickle():
     """The payload class is gone for good: no module that reads a file of log/ can unpickle (the MPI channel
-    pickles messages between the ranks of one job, never a file; legacy_checkpoint.py does, when asked)."""
+    pickles messages between the ranks of one job, never a file), and no module at all unpickles a file."""
     readers = ["train.py", "model.py", "plot_progress.py", "run_files.py", "cli.py", "config.py", "es.py", "plain_state.py",
                "landscape.py", "mpi/rank.py", "mpi/launch.py"] + glob.glob(os.path.join(ROOT, "training", "*.py"))
     for module in readers:
         with open(os.path.join(ROOT, module), encoding="utf-8") as stream:
             source = stream.read()
         assert "import pickle" not in source and "allow_pickle=True" not in source and "np.load(" not in source, module
+    # Anywhere outside the tests, the only unpickling is of messages between the ranks of one job.
+    unpicklers = []
+    for folder, directories, files in os.walk(ROOT):
+        directories[:] = [name for name in directories if not name.startswith(".") and name != "tests"]
+        for name in (name for name in files if name.endswith(".py")):
+            with open(os.path.join(folder, name), encoding="utf-8") as stream:
+                source = stream.read()
+            if re.search(r"pickle\.loads?\(|Unpickler|allow_pickle=True", source):
+                unpicklers.append(os.path.relpath(os.path.join(folder, name), ROOT))
+    assert unpicklers == [os.path.join("mpi", "protocol.py")], unpicklers
 
 
 def forged(document):
@@ -162,31 +170,6 @@ def test_every_damaged_or_foreign_checkpoint_is_refused_in_one_line(tmp_path, sa
         assert_refused_before_any_rank(completed, fragment)
         os.rmdir(path) if special == "directory" else os.unlink(path)
         (tmp_path / (NAME + ".ckpt")).write_bytes(original)
-
-
-@pytest.mark.slow
-def test_an_old_checkpoint_converts_only_when_trusted_and_then_resumes_as_the_uninterrupted_run(tmp_path, saved_run):
-    log_dir, checkpoint, straight = saved_run
-    settings = training.settings.settings_from_checkpoint(checkpoint["settings"])
-    evolution = training.evolution.Evolution.from_state(settings, training.settings.game_of(settings), checkpoint["evolution"])
-    # As the old train.py pickled it: its Evolution class was train.Evolution (protocol 2 names it in plain text).
-    here, there = b"ctraining.evolution\nEvolution\n", b"ctrain\nEvolution\n"
-    pickled = pickle.dumps(evolution, protocol=2)
-    assert pickled.count(here) == 1
-    old = legacy_bytes(dict(checkpoint, evolution=pickled.replace(here, there)))
-    legacy = tmp_path / (NAME + run_files.LEGACY_CHECKPOINT_SUFFIX)
-    assert_refused_before_any_rank(resume_with(tmp_path, old, log_dir, legacy.name), "old pickle format")
-    convert = [sys.executable, os.path.join(ROOT, "legacy_checkpoint.py"), str(legacy)]
-    untrusted = subprocess.run(convert, capture_output=True, text=True, timeout=60)
-    assert_one_line_usage_error(untrusted, "--trust-this-file")
-    assert not os.path.exists(tmp_path / (NAME + ".ckpt"))
-    trusted = subprocess.run(convert + ["--trust-this-file"], capture_output=True, text=True, timeout=60)
-    assert trusted.returncode == 0 and "warning: reading" in trusted.stderr, trusted.stderr
-    assert run_files.read_checkpoint(str(tmp_path / (NAME + ".ckpt")))["rows"] == checkpoint["rows"]
-    resumed = run_train(QUICK + ["--resume", "--generations", "4"], tmp_path)
-    assert "resuming" in resumed.stdout
-    assert comparable(load(tmp_path, NAME, ".hist.json")) == comparable(load(straight, NAME, ".hist.json"))
-    assert load(tmp_path, NAME, ".json")["params"] == load(straight, NAME, ".json")["params"]
 
 
 # Every optimizer, raw and normalised observations: first 2 generations on one layout, then resumed to 4 on

@@ -27,7 +27,7 @@ def cluster(tmp_path_factory):
     with namespace_cluster(str(tmp_path_factory.mktemp("cluster")),
                            {"hosts": LAYOUT, "hosts_open_mpi": MpiVenv("Open MPI", "").hostfile(LAYOUT),
                             "hosts_h2_first": "h2:2\nh3:2\nh1:1\n",
-                            "hosts_h2_first_open_mpi": "h2 slots=2\nh3 slots=2\nh1 slots=1\n"}) as directory:
+                            "hosts_h2_first_open_mpi": MpiVenv("Open MPI", "").hostfile("h2:2\nh3:2\nh1:1\n")}) as directory:
         yield directory
 
 
