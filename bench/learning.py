@@ -73,8 +73,15 @@ def plot_curves(curves, finals, game_name, png_path):
     axes.set_ylabel("episode return")
     axes.set_title("%s (star: final mean on fresh episodes; thin: population's mean training fitness)" % game_name,
                    fontsize=9)
+    finish_figure(figure, axes, png_path, legend_size=8)
+
+
+def finish_figure(figure, axes, png_path, legend_size):
+    """Grid, legend and layout of a curve figure, written whole to `png_path` (a temporary file, then renamed)."""
+    import matplotlib.pyplot as plt
+
     axes.grid(alpha=0.3)
-    axes.legend(fontsize=8)
+    axes.legend(fontsize=legend_size)
     figure.tight_layout()
     temporary = png_path + ".tmp.png"
     figure.savefig(temporary, dpi=110)

@@ -136,3 +136,32 @@ def test_hidden_stall_shows_each_layers_share_of_the_step():
     assert "pepg's step from 2 independent populations" in output, output
     shares = [float(share) for share in re.findall(r"share of the step's squared length ([0-9.]+)", output)]
     assert len(shares) == 2 and abs(sum(shares) - 1) < 0.01, output
+
+
+PPO_PYTHON = os.environ.get("TRAIN_TEST_PPO_PYTHON") or os.path.join(ROOT, ".venv-ppo", "bin", "python")
+
+
+def test_vs_ppo_without_its_venv_says_how_to_make_it(tmp_path):
+    completed = subprocess.run([sys.executable, os.path.join(ROOT, "bench", "vs_ppo.py"), "bullet_hopper",
+                                "--seconds", "5", "--ppo_python", str(tmp_path / "none" / "python")],
+                               cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert completed.returncode == 2 and "Traceback" not in completed.stderr, completed.stderr
+    assert "pip install -r bench/requirements-ppo.txt" in completed.stderr, completed.stderr
+
+
+@pytest.mark.slow
+def test_vs_ppo_trains_both_on_one_clock_and_draws_them(tmp_path):
+    """bench/vs_ppo.py at toy size: ES over a real MPI rank and SB3's PPO (needs the PPO venv)."""
+    if not os.access(PPO_PYTHON, os.X_OK):
+        pytest.skip("no PPO venv at %s: python3 -m venv .venv-ppo && .venv-ppo/bin/pip install -r "
+                    "bench/requirements-ppo.txt" % PPO_PYTHON)
+    png = tmp_path / "vs.png"
+    output = run_bench("vs_ppo.py", "bullet_hopper", "--seconds", "6", "--episodes", "2", "--ppo_eval_every", "2",
+                       "--ppo_python", PPO_PYTHON, "--out", str(tmp_path), "--png", str(png), "--", "-n", "1",
+                       "-t", "4", "--eval_steps", "2", timeout=300)
+    rows = {row[0]: row for row in table_rows(output, r"(ES|PPO) \(")}
+    assert set(rows) == {"ES", "PPO"}, output
+    for row in rows.values():  # ... train steps, seconds, final, (std X)
+        assert int(row[-5]) > 0 and float(row[-4]) >= 6, output  # the budget was spent, on each system's own clock
+    assert re.search(r"first evaluation >= 2000: ES .*, PPO .*", output), output
+    assert png.stat().st_size > 10_000 and "score against seconds: %s" % png in output
