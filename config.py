@@ -132,6 +132,14 @@ class Game:
                 params[start:start + inputs * outputs] = weights * (gain / math.sqrt(inputs))
         return params
 
+    def sigma_scale(self, hidden_share: float):
+        """A multiplier of the starting sigma per parameter: `hidden_share` for the hidden layers' numbers, 1 for
+        the output layer's (its weights, biases and noise log-stds). A linear policy's is all ones."""
+        import numpy as np
+
+        hidden_count = sum(self.layer_param_counts[:-1])
+        return np.concatenate([np.full(hidden_count, float(hidden_share)), np.ones(self.layer_param_counts[-1])])
+
     @property
     def env_kwargs_dict(self) -> dict[str, object]:
         return dict(self.env_kwargs)
@@ -233,11 +241,14 @@ _ANT_RECIPE = types.MappingProxyType({
 # train.py takes each value unless the command line gives that flag; the optimizer_settings apply
 # only when the run's optimizer is the recipe's.
 TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
+    # A network given with --hidden starts as a random network (--init_gain 1) whose hidden layers search at a tenth
+    # of the output layer's sigma (--hidden_sigma 0.1): a tanh layer of 64 then matched the linear policy at 1.5 M
+    # steps. Neither changes the linear policy's runs.
     "bullet_hopper": types.MappingProxyType({
-        "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0,
+        "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, "init_gain": 1.0,
         "optimizer_settings": types.MappingProxyType({
             "update_rule": "clipup", "learning_rate": 0.0075, "sigma_init": 0.04, "sigma_decay": 1.0,
-            "weight_decay": 0.0}),
+            "weight_decay": 0.0, "hidden_sigma": 0.1}),
     }),
     "AntBulletEnv-v0": _ANT_RECIPE,
     # The named ant trains the same linear policy without estool's t/1000 input: its training episodes stop at 300

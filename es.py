@@ -317,6 +317,17 @@ def _initial_mean(x0, num_params):
     return _as_param_vector("x0", x0, num_params)
 
 
+def _initial_sigma(sigma_init, sigma_scale, num_params):
+    """One starting sigma per parameter: sigma_init, times sigma_scale's multiplier for that parameter if given
+    (each finite and > 0; a network's hidden layers may search narrower than its output layer)."""
+    if sigma_scale is None:
+        return np.full(num_params, sigma_init)
+    scale = _as_param_vector("sigma_scale", sigma_scale, num_params)
+    if not np.all(scale > 0):
+        raise ValueError("sigma_scale must be > 0 for every parameter")
+    return sigma_init * scale
+
+
 def _as_param_vector(name, params, num_params):
     vector = np.array(params, dtype=np.float64).reshape(-1)
     if vector.size != num_params:
@@ -667,6 +678,9 @@ class PEPG(MeanCentredStrategy):
     uses only that share of the mirrored pairs, those whose better side scored highest; the
     others still count in the ranks, the baseline and sigma's update.
 
+    sigma_scale (one positive multiplier per parameter): each parameter's sigma starts at
+    sigma_init times its multiplier (SNES takes it too).
+
     average_baseline=True: popsize even, baseline = mean fitness.  False: popsize odd, row 0 is
     the mean itself and its fitness is the baseline.  Rows then are [mean,] mean + eps_k for
     k < popsize // 2, then mean - eps_k.  Defaults are estool's class defaults.
@@ -678,7 +692,7 @@ class PEPG(MeanCentredStrategy):
                  sigma_limit=0.01, sigma_max_change=0.2, learning_rate=0.01,
                  learning_rate_decay=0.9999, learning_rate_limit=0.01, elite_ratio=0.0,
                  popsize=256, average_baseline=True, weight_decay=0.01, rank_fitness=True,
-                 forget_best=True, seed=None, x0=None, update_rule="adam", top_directions=1.0):
+                 forget_best=True, seed=None, x0=None, update_rule="adam", top_directions=1.0, sigma_scale=None):
         super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0, learning_rate,
                          learning_rate_decay, learning_rate_limit, rank_fitness, update_rule)
         self._init_sigma_schedule(sigma_init, sigma_decay, sigma_limit)
@@ -698,7 +712,7 @@ class PEPG(MeanCentredStrategy):
         if self.elite_ratio > 0 and self.elite_popsize < 1:
             raise ValueError(f"elite_ratio {self.elite_ratio} keeps no row of {self.popsize}")
         self.top_directions = _require_real("top_directions", top_directions, 0.0, 1.0, low_open=True)
-        self.sigma = np.full(self.num_params, self.sigma_init)
+        self.sigma = _initial_sigma(self.sigma_init, sigma_scale, self.num_params)
 
     def _row_offset(self):
         return 0 if self.average_baseline else 1
@@ -792,7 +806,8 @@ class SNES(EvolutionStrategy):
     """
 
     def __init__(self, num_params, sigma_init=0.10, popsize=256, center_learning_rate=1.0,
-                 sigma_learning_rate=None, weight_decay=0.0, forget_best=True, seed=None, x0=None):
+                 sigma_learning_rate=None, weight_decay=0.0, forget_best=True, seed=None, x0=None,
+                 sigma_scale=None):
         super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
         if self.popsize % 2:
             raise ValueError(f"SNES samples mirrored pairs and needs an even popsize, got {self.popsize}")
@@ -803,7 +818,7 @@ class SNES(EvolutionStrategy):
             sigma_learning_rate = (3.0 + math.log(self.num_params)) / (5.0 * math.sqrt(self.num_params))
         self.sigma_learning_rate = _require_real("sigma_learning_rate", sigma_learning_rate, low=0.0)
         self.mu = _initial_mean(x0, self.num_params)
-        self.sigma = np.full(self.num_params, self.sigma_init)
+        self.sigma = _initial_sigma(self.sigma_init, sigma_scale, self.num_params)
 
     def _sample(self, generation_seed):
         noise = _standard_normal_rows(generation_seed, self.popsize // 2, self.num_params, antithetic=True)
@@ -940,11 +955,12 @@ OPTIMIZERS = {spec.name: spec for spec in (
     OptimizerSpec("pepg", PEPG, {"sigma_decay": 0.999, "sigma_alpha": 0.20, "sigma_limit": 0.02,
                                  "learning_rate": 0.01, "learning_rate_decay": 1.0,
                                  "learning_rate_limit": 0.01, "weight_decay": 0.005},
-                  _MEAN_FOLLOWING | {"top_directions", "sigma_alpha"},
+                  _MEAN_FOLLOWING | {"top_directions", "sigma_alpha", "sigma_scale"},
                   "PEPG: a per-parameter sigma, mirrored samples, the mean follows a gradient"),
     OptimizerSpec("ses", PEPG, {"sigma_decay": 0.999, "sigma_alpha": 0.20, "sigma_limit": 0.02,
                                 "elite_ratio": 0.1, "weight_decay": 0.005},
-                  frozenset({"sigma_decay", "sigma_alpha"}), "PEPG's elite variant: the mean moves to the best 10%"),
+                  frozenset({"sigma_decay", "sigma_alpha", "sigma_scale"}),
+                  "PEPG's elite variant: the mean moves to the best 10%"),
     OptimizerSpec("openes", OpenES, {"sigma_decay": 0.999, "sigma_limit": 0.02, "learning_rate": 0.01,
                                      "learning_rate_decay": 1.0, "learning_rate_limit": 0.01,
                                      "antithetic": True, "weight_decay": 0.005},
@@ -952,7 +968,7 @@ OPTIMIZERS = {spec.name: spec for spec in (
     OptimizerSpec("ga", SimpleGA, {"sigma_decay": 0.999, "sigma_limit": 0.02, "elite_ratio": 0.1,
                                    "weight_decay": 0.005},
                   frozenset({"sigma_decay"}), "a simple genetic algorithm: elites, crossover, mutation"),
-    OptimizerSpec("snes", SNES, {"weight_decay": 0.0}, frozenset(),
+    OptimizerSpec("snes", SNES, {"weight_decay": 0.0}, frozenset({"sigma_scale"}),
                   "separable natural ES: a per-parameter sigma adapted by natural gradient"),
 )}
 

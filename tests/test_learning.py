@@ -245,6 +245,10 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["cartpole_swingup", "-o", "cma", "--sigma_alpha", "0"], "does not apply to -o cma; it applies to -o pepg, -o ses"),
     (["cartpole_swingup", "--init_gain", "-0.5"], "--init_gain must be from 0 to 100"),
     (["cartpole_swingup", "--init_gain", "nan"], "--init_gain must be from 0 to 100"),
+    (["cartpole_swingup", "-o", "pepg", "--hidden_sigma", "0"], "--hidden_sigma must be a share in (0, 1]"),
+    (["cartpole_swingup", "-o", "pepg", "--hidden_sigma", "1.5"], "--hidden_sigma must be a share in (0, 1]"),
+    (["cartpole_swingup", "-o", "cma", "--hidden_sigma", "0.1"], "does not apply to -o cma; it applies to -o pepg, "
+                                                                 "-o ses, -o snes"),
     (["cartpole_swingup", "--activation", "swish"], "invalid choice"),
     (["cartpole_swingup", "--progress_weight", "3"], "is not one of pybullet's walkers"),
     (["bullet_hopper", "--train_max_steps", "0"], "--train_max_steps must be at least 1"),
@@ -397,6 +401,48 @@ def test_a_random_start_keeps_one_history_for_every_layout_and_across_a_resume(t
     this_seed = training.evolution.new_evolution(settings, training.settings.game_of(settings)).optimizer.current_param()
     assert np.count_nonzero(this_seed) == np.count_nonzero(other_seed) == 16 * 4 + 4 * 3  # every layer's weights
     assert not np.array_equal(this_seed, other_seed)
+
+
+@pytest.mark.parametrize("optimizer", ["pepg", "snes"])
+def test_hidden_sigma_narrows_the_hidden_layers_search_only(optimizer):
+    """--hidden_sigma 0.1: the hidden layers' numbers start at a tenth of --sigma_init, the output layer's (weights,
+    biases, noise log-stds) at --sigma_init; a linear policy, and the default 1, search with one sigma; the hopper's
+    recipe gives 0.1 to its own optimizer (pepg) only."""
+    estool = config.get_game(HOPPER)  # 75, 15 hidden units and output noise
+    scale = estool.sigma_scale(0.1)
+    hidden = 16 * 75 + 75 + 75 * 15 + 15
+    assert scale.shape == (estool.param_count,) and (scale[:hidden] == 0.1).all() and (scale[hidden:] == 1).all()
+    assert (config.with_network(estool, ()).sigma_scale(0.1) == 1).all()
+    arguments = [HOPPER, "--hidden", "8", "--init_gain", "1", "-o", optimizer, "--sigma_init", "0.04", "-n", "2",
+                 "-t", "4"]
+    for given, hidden_sigma in ((["--hidden_sigma", "0.1"], 0.004), (["--hidden_sigma", "1"], 0.04),
+                                (["--recipe", "0"], 0.04), ([], 0.004 if optimizer == "pepg" else 0.04)):
+        settings = training.settings.parse_settings(arguments + given)
+        sigma = training.evolution.new_evolution(settings, training.settings.game_of(settings)).optimizer.sigma
+        assert sigma.shape == (16 * 8 + 8 + 8 * 3 + 3,)
+        assert np.allclose(sigma[:16 * 8 + 8], hidden_sigma) and np.allclose(sigma[16 * 8 + 8:], 0.04)
+    population = es.make_optimizer(optimizer, 4, 8, sigma_init=0.5, sigma_scale=[1, 1, 0.01, 0.01], seed=3).ask()
+    spread = np.abs(population - population.mean(axis=0)).max(axis=0)
+    assert (spread[2:] < 0.05).all() and (spread[:2] > 0.05).all()
+    with pytest.raises(ValueError, match="sigma_scale must be > 0"):
+        es.make_optimizer(optimizer, 2, 8, sigma_scale=[1, 0])
+
+
+@pytest.mark.slow
+def test_hidden_sigma_keeps_one_history_for_every_layout_and_across_a_resume(tmp_path):
+    """--hidden 4 --init_gain 1 --hidden_sigma 0.1 over real MPI ranks: straight, and stopped at generation 2 then
+    resumed on another layout under mpiexec, equal; with one sigma for all (the default), another history."""
+    narrow = HOPPER_QUICK + ["--hidden", "4", "--init_gain", "1", "--hidden_sigma", "0.1"]
+    name = "bullet_hopper-h4.pepg.1.8"
+    run_train(narrow + ["-n", "2", "-t", "4", "--generations", "3"], tmp_path / "straight")
+    run_train(narrow + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
+    run_train(narrow + ["-n", "4", "-t", "2", "--generations", "3", "--resume"], tmp_path / "resumed", MPIRUN + ("-n", "3"))
+    run_train(HOPPER_QUICK + ["--hidden", "4", "--init_gain", "1", "-n", "2", "-t", "4", "--generations", "3"],
+              tmp_path / "one_sigma")
+    straight = hopper_history(tmp_path / "straight", name)
+    assert straight == hopper_history(tmp_path / "resumed", name) and len(straight) == 3
+    assert straight != hopper_history(tmp_path / "one_sigma", name)
+    assert load(tmp_path / "straight", name, ".json")["params"] == load(tmp_path / "resumed", name, ".json")["params"]
 
 
 @pytest.mark.slow

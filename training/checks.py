@@ -192,6 +192,7 @@ ALLOWED = {
        for name in ("learning_rate", "learning_rate_limit")},
     "sigma_init": Allowed(*SIGMA_INIT_RANGE, "from %g to %g" % SIGMA_INIT_RANGE),
     "init_gain": Allowed(0, INIT_GAIN_MAX, "from 0 to %g" % INIT_GAIN_MAX),
+    "hidden_sigma": Allowed(0, 1, "a share in (0, 1]", low_open=True),
     "top_directions": Allowed(0, 1, "a share in (0, 1]", low_open=True),
     "sigma_alpha": Allowed(0, 1, "from 0 to 1"),
     **{name: Allowed(0, 1, "in (0, 1]", low_open=True) for name in ("sigma_decay", "learning_rate_decay")},

@@ -178,10 +178,12 @@ def _checked_array(state, key, shape, optional=False):
     return value.astype(np.float64)
 
 
-def optimizer_options(settings):
-    """The optimizer options the settings choose (unset ones are left to es.py's presets)."""
+def optimizer_options(settings, game):
+    """The optimizer options the settings choose for `game`'s network (unset ones are left to es.py's presets)."""
     options = {option: getattr(settings, name) for name, option in OPTIMIZER_OPTION_SETTINGS.items()
                if getattr(settings, name) != SETTING_DEFAULTS[name]}
+    if "sigma_scale" in options:  # --hidden_sigma: a multiplier per parameter, from the network's layout
+        options["sigma_scale"] = game.sigma_scale(options["sigma_scale"])
     if "learning_rate" in options and "learning_rate_limit" not in options:
         options["learning_rate_limit"] = options["learning_rate"]  # no decay below the rate given
     return options
@@ -192,7 +194,7 @@ def new_evolution(settings, game):
         settings.init_gain, np.random.default_rng(episode_job_seed(settings.seed_start, START_STREAM, 0, 0)))
     optimizer = es.make_optimizer(settings.optimizer, game.param_count, settings.popsize, sigma_init=settings.sigma_init,
                                   seed=settings.seed_start, weight_decay=settings.weight_decay, x0=start,
-                                  **optimizer_options(settings))
+                                  **optimizer_options(settings, game))
     return Evolution(optimizer, game.input_size if settings.obs_norm else None)
 
 

@@ -20,7 +20,8 @@ from training import sinks
 OPTIMIZER_OPTION_SETTINGS = {"sigma_decay": "sigma_decay", "antithetic": "antithetic", "cma_diagonal": "diagonal",
                              "update_rule": "update_rule", "learning_rate": "learning_rate",
                              "learning_rate_decay": "learning_rate_decay", "learning_rate_limit": "learning_rate_limit",
-                             "top_directions": "top_directions", "sigma_alpha": "sigma_alpha"}
+                             "top_directions": "top_directions", "sigma_alpha": "sigma_alpha",
+                             "hidden_sigma": "sigma_scale"}
 
 
 class UsageError(Exception):
@@ -61,6 +62,10 @@ class Settings:
         "help": "start a network with hidden layers as a random network: every layer's weights, the output "
                 "layer's too, at N(0, GAIN^2 / its inputs), drawn from the run seed, the biases at 0; 0: every "
                 "parameter at 0, as estool (a linear policy starts at 0 whatever the gain)"})
+    hidden_sigma: float = dataclasses.field(default=1.0, metadata={
+        "help": "the hidden layers' starting sigma as a share of --sigma_init (pepg, ses, snes; the output layer "
+                "keeps --sigma_init): below 1 their part of each step shrinks, which is mostly noise while the "
+                "output layer's carries the signal; 1: one sigma for all, as estool"})
     weight_decay: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "L2 pull toward zero on the fitness; optimizer default if unset"})
     hidden: Optional[str] = dataclasses.field(default=None, metadata={
