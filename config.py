@@ -243,7 +243,8 @@ _ANT_RECIPE = types.MappingProxyType({
 TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
     # A network given with --hidden starts as a random network (--init_gain 1) whose hidden layers search at a tenth
     # of the output layer's sigma (--hidden_sigma 0.1): a tanh layer of 64 then matched the linear policy at 1.5 M
-    # steps. Neither changes the linear policy's runs.
+    # steps on seed 0 (2179.2 against 2169.6; seed 1: 265.4, docs/results.md). Neither changes the linear policy's
+    # runs.
     "bullet_hopper": types.MappingProxyType({
         "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, "init_gain": 1.0,
         "optimizer_settings": types.MappingProxyType({

@@ -545,6 +545,7 @@ TRAIN_NONSENSE = {
     "--top_directions": ["0", "-1", "1.5", "nan", "inf", "-inf", "1e308", "abc"],
     "--sigma_alpha": ["-1", "1.5", "nan", "inf", "-inf", "1e308", "abc"],
     "--init_gain": ["-1", "101", "nan", "inf", "-inf", "1e308", "abc"],
+    "--hidden_sigma": ["0", "-0.1", "1.5", "1e-320", "nan", "inf", "-inf", "abc"],
     "--generations": ["0", "-1", "1000000000000000000000000", "1e308", "abc"],
     "--steps": ["0", "-1", "1000000000000000000000000", "1e308", "abc"],
     "--time_limit": ["0", "-1", "nan", "inf", "-1e-320", "1e308"],
@@ -558,9 +559,9 @@ TRAIN_NONSENSE = {
     "-s": ["-1", "-1000000000000", "1e308", "abc"],
 }
 # What each flag needs beside it to be checked at all (-o pepg takes --learning_rate, --sigma_decay, --top_directions,
-# --sigma_alpha).
+# --sigma_alpha, --hidden_sigma).
 TRAIN_CONTEXT = {"--learning_rate": ["-o", "pepg"], "--sigma_decay": ["-o", "pepg"], "--top_directions": ["-o", "pepg"],
-                 "--sigma_alpha": ["-o", "pepg"],
+                 "--sigma_alpha": ["-o", "pepg"], "--hidden_sigma": ["-o", "pepg", "--hidden", "4"],
                  "--train_max_steps_final": ["--train_max_steps", "100"]}
 
 

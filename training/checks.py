@@ -26,6 +26,7 @@ COUNT_LIMITS = {"num_worker": 100_000, "num_worker_trial": 100_000, "num_episode
 
 SIGMA_INIT_RANGE = (1e-8, 1e4)
 INIT_GAIN_MAX = 100.0  # weights of 100 / sqrt(inputs) already saturate every tanh unit
+HIDDEN_SIGMA_MIN = 1e-6  # of --sigma_init: the hidden layers then hardly move; far smaller underflows to a zero sigma
 LEARNING_RATE_RANGE = (1e-9, 1e3)
 WEIGHT_DECAY_MAX = 1e3
 SHAPING_LIMIT = 1e6  # --fall_penalty
@@ -192,7 +193,7 @@ ALLOWED = {
        for name in ("learning_rate", "learning_rate_limit")},
     "sigma_init": Allowed(*SIGMA_INIT_RANGE, "from %g to %g" % SIGMA_INIT_RANGE),
     "init_gain": Allowed(0, INIT_GAIN_MAX, "from 0 to %g" % INIT_GAIN_MAX),
-    "hidden_sigma": Allowed(0, 1, "a share in (0, 1]", low_open=True),
+    "hidden_sigma": Allowed(HIDDEN_SIGMA_MIN, 1, "from %g to 1" % HIDDEN_SIGMA_MIN),
     "top_directions": Allowed(0, 1, "a share in (0, 1]", low_open=True),
     "sigma_alpha": Allowed(0, 1, "from 0 to 1"),
     **{name: Allowed(0, 1, "in (0, 1]", low_open=True) for name in ("sigma_decay", "learning_rate_decay")},
