@@ -184,12 +184,14 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     assert settings.update_rule == "clipup" and settings.run_name == "bullet_hopper-h0.pepg.1.32"
     given = training.settings.parse_settings([HOPPER, "--obs_norm", "0", "--hidden", "64,32", "--learning_rate", "0.02"])
     assert (given.obs_norm, given.hidden, given.learning_rate, given.update_rule) == (False, "64,32", 0.02, "clipup")
+    assert (given.init_gain, given.hidden_sigma) == (0.5, 0.1)  # a network from --hidden: random, hidden search narrow
     estool_network = training.settings.parse_settings([HOPPER, "--hidden", "game"])
     assert estool_network.hidden is None and training.settings.game_of(estool_network) is config.get_game(HOPPER)
     assert estool_network.run_name == "bullet_hopper.pepg.1.32"
     # Another optimizer takes the recipe's game settings but none of its optimizer's.
     other = training.settings.parse_settings([HOPPER, "-o", "cma"])
     assert other.obs_norm and other.hidden == "0" and other.update_rule is None and other.sigma_decay is None
+    assert (other.init_gain, other.hidden_sigma) == (0.5, 1.0)
     # The biped's recipe cancels BipedalWalker's -100 for a fall in training (a negative --fall_penalty).
     biped = training.settings.parse_settings(["biped", "-n", "2", "-t", "16"])
     assert (biped.fall_penalty, biped.sigma_init, biped.run_name) == (-100.0, 0.2, "biped-h0.pepg.1.32")
@@ -388,7 +390,8 @@ def test_a_random_start_keeps_one_history_for_every_layout_and_across_a_resume(t
     run_train(hidden + ["-n", "2", "-t", "4", "--generations", "3"], tmp_path / "straight")
     run_train(hidden + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
     run_train(hidden + ["-n", "4", "-t", "2", "--generations", "3", "--resume"], tmp_path / "resumed", MPIRUN + ("-n", "3"))
-    run_train(HOPPER_QUICK + ["--hidden", "4", "-n", "2", "-t", "4", "--generations", "3"], tmp_path / "zero")
+    run_train(HOPPER_QUICK + ["--hidden", "4", "--init_gain", "0", "-n", "2", "-t", "4", "--generations", "3"],
+              tmp_path / "zero")
     straight = hopper_history(tmp_path / "straight", name)
     assert straight == hopper_history(tmp_path / "resumed", name) and len(straight) == 3
     assert straight != hopper_history(tmp_path / "zero", name)
@@ -431,14 +434,14 @@ def test_hidden_sigma_narrows_the_hidden_layers_search_only(optimizer):
 @pytest.mark.slow
 def test_hidden_sigma_keeps_one_history_for_every_layout_and_across_a_resume(tmp_path):
     """--hidden 4 --init_gain 1 --hidden_sigma 0.1 over real MPI ranks: straight, and stopped at generation 2 then
-    resumed on another layout under mpiexec, equal; with one sigma for all (the default), another history."""
+    resumed on another layout under mpiexec, equal; with one sigma for all (estool's), another history."""
     narrow = HOPPER_QUICK + ["--hidden", "4", "--init_gain", "1", "--hidden_sigma", "0.1"]
     name = "bullet_hopper-h4.pepg.1.8"
     run_train(narrow + ["-n", "2", "-t", "4", "--generations", "3"], tmp_path / "straight")
     run_train(narrow + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
     run_train(narrow + ["-n", "4", "-t", "2", "--generations", "3", "--resume"], tmp_path / "resumed", MPIRUN + ("-n", "3"))
-    run_train(HOPPER_QUICK + ["--hidden", "4", "--init_gain", "1", "-n", "2", "-t", "4", "--generations", "3"],
-              tmp_path / "one_sigma")
+    run_train(HOPPER_QUICK + ["--hidden", "4", "--init_gain", "1", "--hidden_sigma", "1", "-n", "2", "-t", "4",
+                              "--generations", "3"], tmp_path / "one_sigma")
     straight = hopper_history(tmp_path / "straight", name)
     assert straight == hopper_history(tmp_path / "resumed", name) and len(straight) == 3
     assert straight != hopper_history(tmp_path / "one_sigma", name)
