@@ -84,21 +84,24 @@ def zoo_schedule(value):
     return value
 
 
-def ppo_evaluate(policy, normalisation, env, episodes, seed):
-    """Mean and std of the env's own reward over `episodes` episodes seeded as model.simulate seeds them,
-    PPO's deterministic action on the observation normalised with the statistics of this moment."""
+class DeterministicPPO:
+    """PPO's policy as model.simulate plays a policy: its mean action on the observation normalised with the
+    statistics of this moment."""
+
+    def __init__(self, agent, normalisation):
+        self.agent, self.normalisation = agent, normalisation
+
+    def get_action(self, obs, t, rng, deterministic):
+        return self.agent.predict(self.normalisation.normalize_obs(obs), deterministic=True)[0]
+
+
+def ppo_evaluate(agent, normalisation, env, episodes, seed):
+    """Mean and std of the env's own reward over `episodes` episodes, seeded and played by model.simulate as the
+    ES side's replays are."""
     import model
 
-    returns = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=model.episode_seed(seed, episode))
-        total, done = 0.0, False
-        while not done:
-            action, _ = policy.predict(normalisation.normalize_obs(obs), deterministic=True)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
+    returns, _ = model.simulate(DeterministicPPO(agent, normalisation), env, num_episode=episodes, seed=seed,
+                                train_mode=False)
     return float(np.mean(returns)), float(np.std(returns))
 
 
@@ -128,7 +131,7 @@ def run_ppo(args):
                 sde_sample_freq=zoo["sde_sample_freq"], policy_kwargs=policy_kwargs, seed=args.seed, device="cpu",
                 verbose=0)
     eval_env = model.make_env(game)
-    curve = open(args.curve, "w")
+    curve = open(args.curve, "w")  # closed at the end; a row per line, flushed, so a stopped run keeps its rows
 
     def write(row):
         curve.write(json.dumps(row) + "\n")
@@ -160,8 +163,8 @@ def run_ppo(args):
     return 0
 
 
-def ppo_curve(args, out):
-    """Run the PPO child in the PPO venv; its Curve."""
+def ppo_curve(args, zoo, out):
+    """Run the PPO child in the PPO venv (`zoo`: the RL Zoo settings it trains with); its Curve."""
     curve_path = os.path.join(out, "ppo.%s.seed%d.jsonl" % (args.game, args.seed))
     command = [args.ppo_python, os.path.abspath(__file__), args.game, "--ppo_child", "--seconds", str(args.seconds),
                "--episodes", str(args.episodes), "--seed", str(args.seed), "--ppo_eval_every",
@@ -170,7 +173,6 @@ def ppo_curve(args, out):
     with open(curve_path) as stream:
         rows = [json.loads(line) for line in stream]
     final = rows.pop()
-    zoo = RL_ZOO_PPO[config.get_game(args.game).env_id]
     return Curve("PPO (SB3, RL Zoo's settings)", "1 process stepping %d envs, torch on %d threads"
                  % (zoo["n_envs"], final["threads"]),
                  [(row["seconds"], row["steps"], row["score"]) for row in rows], final["steps"], final["seconds"],
@@ -279,7 +281,7 @@ def main(argv=None):
                                                                        os.cpu_count()), flush=True)
     curves = [es_curve(args, argv[split + 1:], out)]
     print("ES done: %d evaluations" % len(curves[0].points), flush=True)
-    curves.append(ppo_curve(args, out))
+    curves.append(ppo_curve(args, RL_ZOO_PPO[env_id], out))
     compare(curves, args.thresholds)
     png_path = args.png or os.path.join(out, "%s.vs_ppo.png" % args.game)
     os.makedirs(os.path.dirname(os.path.abspath(png_path)), exist_ok=True)

@@ -331,9 +331,8 @@ def test_a_host_cut_off_ends_the_run_within_the_silence_timeout_naming_it(cluste
 @pytest.mark.slow
 @pytest.mark.parametrize("family", MPI_FAMILIES)
 def test_ctrl_c_during_a_partition_never_crashes_the_master(cluster, tmp_path, family):
-    """Ctrl-C (SIGINT to the launcher) with h3 cut off: the master saves and ends the run, 2 times out of 2 (once
-    under Open MPI),
-    without a segfault, and nothing is left running once h3 is back. The TCP keepalive UCX asks for is made
+    """Ctrl-C (SIGINT to the launcher) with h3 cut off: the master saves and ends the run, 2 times out of 2 (1 of 1
+    under Open MPI), without a segfault, and nothing is left running once h3 is back. The TCP keepalive UCX asks for is made
     short, so MPI takes h3's rank for lost before the Ctrl-C (as it does after about 30 s by default). Under
     Open MPI (FAST_LIFELINE) mpirun notices the lost daemon 2-4 s after the cut, so the Ctrl-C comes 1 s after it."""
     mpi = mpi_venv(family)
