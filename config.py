@@ -25,6 +25,11 @@ from dataclasses import dataclass, replace
 import cli
 
 ACTIVATIONS = ("tanh", "relu", "sigmoid", "passthru", "softmax")
+# A noisy layer's noise std is exp(NOISE_LOG_STD_FACTOR * log_std + noise_bias), as in estool.
+NOISE_LOG_STD_FACTOR = 0.5
+# The noise std a random start (--init_gain) gives a noisy layer: estool's zero log-std means a std of 1 on actions
+# bounded by 1, so the first policies act at random (training episodes of about 10 steps on the hopper).
+RANDOM_START_NOISE_STD = 0.05
 # How the network's output becomes env.step's action (see Game.action_mode).
 ACTION_MODES = ("raw", "scale", "argmax")
 # The time input of estool's networks that have one: t/TIME_FACTOR, t the step in the episode.
@@ -118,18 +123,23 @@ class Game:
     def starting_params(self, gain: float, rng):
         """The numpy vector where a run's search starts. A network with hidden layers starts as a random network:
         every layer's weights, the output layer's too, drawn from N(0, gain^2 / its inputs) by rng (a numpy
-        Generator), layer by layer from the first; the biases and the noise log-stds at 0. The output layer is drawn
-        as well because at 0 it hides the hidden layers: a perturbation of their weights would not move the actions
-        to first order, so their part of pepg's step would be noise alone (bench/hidden_stall.py; issue 26). A
-        linear policy has no hidden layer and starts at 0 for any gain. gain 0: the zero vector, estool's."""
+        Generator), layer by layer from the first; the biases at 0, and a noisy layer's noise at a std of
+        RANDOM_START_NOISE_STD. The output layer is drawn as well because at 0 it hides the hidden layers: a
+        perturbation of their weights would not move the actions to first order, so their part of pepg's step would
+        be noise alone (bench/hidden_stall.py; issue 26). A linear policy has no hidden layer and starts at 0 for
+        any gain. gain 0: the zero vector, estool's."""
         import numpy as np  # as game_from_env_id does: listing the games (python config.py) needs no numpy
 
         params = np.zeros(self.param_count)
         if gain and len(self.layer_shapes) > 1:
             layer_starts = np.cumsum((0,) + self.layer_param_counts)
-            for (inputs, outputs), start in zip(self.layer_shapes, layer_starts):
+            start_log_std = (math.log(RANDOM_START_NOISE_STD) - self.noise_bias) / NOISE_LOG_STD_FACTOR
+            for index, ((inputs, outputs), start) in enumerate(zip(self.layer_shapes, layer_starts)):
                 weights = rng.standard_normal(inputs * outputs)
                 params[start:start + inputs * outputs] = weights * (gain / math.sqrt(inputs))
+                if self.layer_is_noisy(index):
+                    noise_start = start + inputs * outputs + outputs
+                    params[noise_start:noise_start + outputs] = start_log_std
         return params
 
     def sigma_scale(self, hidden_share: float):

@@ -38,10 +38,8 @@ import numpy as np
 
 import config
 import run_files
-from config import Game, UnknownGameError, get_game, silenced_stdout
+from config import NOISE_LOG_STD_FACTOR, Game, UnknownGameError, get_game, silenced_stdout
 
-# Log-std is scaled by this before exp(), as in estool.
-NOISE_LOG_STD_FACTOR = 0.5
 DEFAULT_RECORD_FPS = 30
 RECORD_EXTENSIONS = (".gif", ".mp4")
 
@@ -241,6 +239,15 @@ class Model:
 
         t is the step index, a scalar or one per row; it is used only if the game has a time input.
         """
+        return self._through(self.layers, self._input_rows(obs_batch, t), rng, deterministic)
+
+    def last_hidden_features(self, obs_batch: np.ndarray, t=0) -> np.ndarray:
+        """What the output layer reads, without noise, for a batch of observations at step t, shape (B, width): the
+        last hidden layer's activations, or for a linear policy the input rows themselves (normalised, with the
+        time)."""
+        return self._through(self.layers[:-1], self._input_rows(obs_batch, t), None, True)
+
+    def _input_rows(self, obs_batch, t):
         obs_batch = np.asarray(obs_batch, dtype=np.float64)
         rows = obs_batch.reshape(obs_batch.shape[0], -1)
         if self.observation_normalization is not None and rows.shape[1] == self.game.input_size:
@@ -250,8 +257,10 @@ class Model:
                                           (rows.shape[0],))
             rows = np.concatenate([rows, time_column[:, None]], axis=1)
         self._check_input_width(rows.shape[1])
-        h = rows
-        for weights, bias, noise_std, activation in self.layers:
+        return rows
+
+    def _through(self, layers, h, rng, deterministic):
+        for weights, bias, noise_std, activation in layers:
             h = h @ weights + bias
             if noise_std is not None and not deterministic:
                 h = h + self._require_rng(rng).standard_normal(h.shape) * noise_std

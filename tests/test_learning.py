@@ -372,12 +372,18 @@ def test_a_random_start_draws_every_layers_weights_and_from_the_run_seed_alone()
     assert not np.array_equal(policy.forward(states, 0), actions)
     # A linear policy has nothing to draw.
     assert not config.with_network(config.get_game(HOPPER), ()).starting_params(1.0, np.random.default_rng(5)).any()
-    # estool's hopper network (75, 15) evolves its output noise: that log-std starts at 0 with the biases.
+    # estool's hopper network (75, 15) evolves its output noise: a random start gives it a small std, the zero
+    # start estool's log-std of 0 (a std of 1).
     estool = config.get_game(HOPPER)
     assert estool.layer_is_noisy(2) and estool.param_count == 16 * 75 + 75 + 75 * 15 + 15 + 15 * 3 + 3 + 3
     drawn = estool.starting_params(1.0, np.random.default_rng(1))
-    assert np.count_nonzero(drawn) == 16 * 75 + 75 * 15 + 15 * 3 and not drawn[16 * 75:16 * 75 + 75].any()
-    assert not drawn[-6:].any()  # the output biases and noise log-stds
+    assert np.count_nonzero(drawn) == 16 * 75 + 75 * 15 + 15 * 3 + 3 and not drawn[16 * 75:16 * 75 + 75].any()
+    assert not drawn[-6:-3].any()  # the output biases
+    noisy = model.make_model(estool)
+    noisy.set_model_params(drawn)
+    assert np.allclose(noisy.layers[-1][2], config.RANDOM_START_NOISE_STD)
+    noisy.set_model_params(estool.starting_params(0.0, None))
+    assert np.array_equal(noisy.layers[-1][2], np.ones(3))
 
 
 @pytest.mark.slow
@@ -431,17 +437,57 @@ def test_hidden_sigma_narrows_the_hidden_layers_search_only(optimizer):
         es.make_optimizer(optimizer, 2, 8, sigma_scale=[1, 0])
 
 
+def test_match_linear_step_scales_sigma_and_the_learning_rate_by_the_length_of_the_start_networks_features():
+    """--match_linear_step: sigma_init, the learning rate and their floors times sqrt(observations) / the rms
+    length of the features the start's output layer reads, on standard normal observations at step 0; 1 for a
+    linear policy, a zero start and without the flag; cma scales its sigma only."""
+    arguments = [HOPPER, "--hidden", "game", "-n", "2", "-t", "4", "--match_linear_step", "1"]
+    settings = training.settings.parse_settings(arguments)
+    game = training.settings.game_of(settings)
+    start = game.starting_params(settings.init_gain, np.random.default_rng(
+        training.evolution.episode_job_seed(0, training.evolution.START_STREAM, 0, 0)))
+    rows = np.random.default_rng(training.evolution.episode_job_seed(0, training.evolution.START_STREAM, 0, 1)
+                                 ).standard_normal((training.evolution.FEATURE_PROBE_ROWS, 15))
+    first, second = start[:16 * 75].reshape(16, 75), start[16 * 75 + 75:16 * 75 + 75 + 75 * 15].reshape(75, 15)
+    features = np.tanh(np.tanh(np.hstack([rows, np.zeros((len(rows), 1))]) @ first) @ second)  # biases 0, time 0
+    expected = np.sqrt(15 / np.mean(np.sum(features ** 2, axis=1)))
+    scale = training.evolution.linear_step_scale(settings, game, start)
+    assert scale == float("%.3g" % expected) and 4 < scale < 7  # estool's 75-15 network reads short features
+    pepg = training.evolution.new_evolution(settings, game).optimizer
+    assert pepg.learning_rate == pepg.learning_rate_limit == pytest.approx(0.0075 * scale)
+    assert pepg.sigma_limit == pytest.approx(0.02 * scale)  # pepg's preset floor
+    assert np.allclose(pepg.sigma[:16 * 75 + 75 + 75 * 15 + 15], 0.004 * scale) and np.allclose(pepg.sigma[-48:],
+                                                                                                0.04 * scale)
+    cma = training.evolution.new_evolution(*both(arguments + ["-o", "cma"])).optimizer
+    assert cma.sigma_init == pytest.approx(0.1 * scale)
+    policy = model.make_model(game)
+    policy.set_model_params(start)
+    assert np.allclose(policy.last_hidden_features(rows[:5], 0), features[:5])
+    for other in (["--match_linear_step", "0"], ["--init_gain", "0"], ["--hidden", "0"]):
+        settings, game = both(arguments + other)
+        optimizer = training.evolution.new_evolution(settings, game).optimizer
+        assert optimizer.learning_rate == 0.0075 and optimizer.sigma.max() == 0.04, other
+    linear = model.make_model(config.with_network(config.get_game(HOPPER), ()))  # its input rows, time included
+    assert np.array_equal(linear.last_hidden_features(rows[:2], 500), np.hstack([rows[:2], [[0.5], [0.5]]]))
+
+
+def both(arguments):
+    settings = training.settings.parse_settings(arguments)
+    return settings, training.settings.game_of(settings)
+
+
 @pytest.mark.slow
-def test_hidden_sigma_keeps_one_history_for_every_layout_and_across_a_resume(tmp_path):
-    """--hidden 4 --init_gain 1 --hidden_sigma 0.1 over real MPI ranks: straight, and stopped at generation 2 then
-    resumed on another layout under mpiexec, equal; with one sigma for all (estool's), another history."""
-    narrow = HOPPER_QUICK + ["--hidden", "4", "--init_gain", "1", "--hidden_sigma", "0.1"]
+def test_hidden_sigma_and_a_matched_step_keep_one_history_for_every_layout_and_across_a_resume(tmp_path):
+    """--hidden 4 --init_gain 1 --hidden_sigma 0.1 --match_linear_step 1 over real MPI ranks: straight, and stopped
+    at generation 2 then resumed on another layout under mpiexec, equal; with one sigma for all and the step as
+    given (estool's), another history."""
+    narrow = HOPPER_QUICK + ["--hidden", "4", "--init_gain", "1", "--hidden_sigma", "0.1", "--match_linear_step", "1"]
     name = "bullet_hopper-h4.pepg.1.8"
     run_train(narrow + ["-n", "2", "-t", "4", "--generations", "3"], tmp_path / "straight")
     run_train(narrow + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
     run_train(narrow + ["-n", "4", "-t", "2", "--generations", "3", "--resume"], tmp_path / "resumed", MPIRUN + ("-n", "3"))
-    run_train(HOPPER_QUICK + ["--hidden", "4", "--init_gain", "1", "--hidden_sigma", "1", "-n", "2", "-t", "4",
-                              "--generations", "3"], tmp_path / "one_sigma")
+    run_train(HOPPER_QUICK + ["--hidden", "4", "--init_gain", "1", "--hidden_sigma", "1", "--match_linear_step", "0",
+                              "-n", "2", "-t", "4", "--generations", "3"], tmp_path / "one_sigma")
     straight = hopper_history(tmp_path / "straight", name)
     assert straight == hopper_history(tmp_path / "resumed", name) and len(straight) == 3
     assert straight != hopper_history(tmp_path / "one_sigma", name)

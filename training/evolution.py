@@ -189,12 +189,50 @@ def optimizer_options(settings, game):
     return options
 
 
+# What --match_linear_step multiplies along with sigma_init, where the optimizer has it (its option or preset).
+STEP_LENGTH_OPTIONS = ("sigma_limit", "learning_rate", "learning_rate_limit")
+FEATURE_PROBE_ROWS = 1024  # unit-variance observations the start network's features are measured on
+
+
+def linear_step_scale(settings, game, start):
+    """--match_linear_step's multiplier: sqrt(observations) / the rms length of the features the start network's
+    output layer reads, on FEATURE_PROBE_ROWS standard normal observations (what --obs_norm feeds) at step 0,
+    drawn from the run seed. A linear policy reads the observations themselves, so the multiplier makes a
+    perturbation of the output layer move the actions as far as the same perturbation of a linear policy.
+    Rounded to 3 significant digits, so that hosts whose BLAS rounds otherwise agree; 1 when the flag is off, for
+    a linear policy and for a zero start."""
+    if not settings.match_linear_step or len(game.layer_shapes) == 1 or not start.any():
+        return 1.0
+    policy = model_module().Model(game)
+    policy.set_model_params(start)
+    rows = np.random.default_rng(episode_job_seed(settings.seed_start, START_STREAM, 0, 1)).standard_normal(
+        (FEATURE_PROBE_ROWS, game.input_size))
+    features = policy.last_hidden_features(rows, 0)
+    scale = math.sqrt(game.input_size / np.mean(np.sum(features ** 2, axis=1)))
+    return float("%.3g" % scale)
+
+
+def step_length_options(optimizer_name, options, scale):
+    """`options` with STEP_LENGTH_OPTIONS multiplied by `scale`, taken from the optimizer's presets where not given."""
+    presets = es.OPTIMIZERS[optimizer_name].presets
+    scaled = dict(options)
+    for name in STEP_LENGTH_OPTIONS:
+        value = options.get(name, presets.get(name))
+        if value is not None:
+            scaled[name] = value * scale
+    return scaled
+
+
 def new_evolution(settings, game):
     start = game.starting_params(
         settings.init_gain, np.random.default_rng(episode_job_seed(settings.seed_start, START_STREAM, 0, 0)))
-    optimizer = es.make_optimizer(settings.optimizer, game.param_count, settings.popsize, sigma_init=settings.sigma_init,
-                                  seed=settings.seed_start, weight_decay=settings.weight_decay, x0=start,
-                                  **optimizer_options(settings, game))
+    scale = linear_step_scale(settings, game, start)
+    options = optimizer_options(settings, game)
+    if scale != 1.0:
+        options = step_length_options(settings.optimizer, options, scale)
+    optimizer = es.make_optimizer(settings.optimizer, game.param_count, settings.popsize,
+                                  sigma_init=settings.sigma_init * scale, seed=settings.seed_start,
+                                  weight_decay=settings.weight_decay, x0=start, **options)
     return Evolution(optimizer, game.input_size if settings.obs_norm else None)
 
 
