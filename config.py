@@ -252,11 +252,12 @@ _ANT_RECIPE = types.MappingProxyType({
 # only when the run's optimizer is the recipe's.
 TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
     # A network given with --hidden starts as a random network (--init_gain 0.5) whose hidden layers search at a
-    # tenth of the output layer's sigma (--hidden_sigma 0.1): a tanh layer of 64 then reached 1814.6 and 2087.3 at
-    # 1.5 M steps (seeds 0 and 1; the linear policy 2169.6 and 2176.2; docs/results.md). Neither changes the linear
-    # policy's runs.
+    # tenth of the output layer's sigma (--hidden_sigma 0.1), its sigma and learning rate matched to the length of
+    # the features its output layer reads (--match_linear_step; docs/results.md). None of the three changes the
+    # linear policy's runs.
     "bullet_hopper": types.MappingProxyType({
         "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, "init_gain": 0.5,
+        "match_linear_step": True,
         "optimizer_settings": types.MappingProxyType({
             "update_rule": "clipup", "learning_rate": 0.0075, "sigma_init": 0.04, "sigma_decay": 1.0,
             "weight_decay": 0.0, "hidden_sigma": 0.1}),

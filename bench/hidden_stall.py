@@ -11,6 +11,8 @@ with the normalization of --normalization FILE.json (or raw observations). Print
   without the alive bonus);
 - over the states of that episode: the share of action values beyond the env's clip at |a| = 1, the rms
   hidden pre-activation and the share of hidden units with |pre-activation| > 2 (tanh's flat part);
+- how much shorter the features the output layer reads are than the observations (train.py's
+  --match_linear_step multiplies sigma and the learning rate by that);
 - per layer (and for every parameter at once): the rms change of the action vector, over those states, when
   that layer's parameters alone move by N(0, sigma^2) each: how much each layer's noise moves the policy
   (--hidden_sigma: the hidden layers' parameters move by that sigma instead, here and below);
@@ -77,6 +79,8 @@ def main(argv=None):
     parser.add_argument("--normalization", help="a file whose observation normalization the start is shown")
     parser.add_argument("--sigma", type=float, default=0.04)
     parser.add_argument("--hidden_sigma", type=float, help="the hidden layers' sigma (default: --sigma)")
+    parser.add_argument("--match_linear_step", action="store_true",
+                        help="multiply the sigmas by the features' shortness, as train.py's --match_linear_step")
     parser.add_argument("--pairs", type=int, default=32)
     parser.add_argument("--draws", type=int, default=20, help="perturbations per layer for the action changes")
     parser.add_argument("--seed", type=int, default=0)
@@ -118,11 +122,18 @@ def main(argv=None):
         print("normalised inputs over the episode: rms %.3f, max |x| %.2f" % (np.sqrt(np.mean(rows ** 2)),
                                                                            np.abs(rows).max()))
 
+    from training.evolution import feature_length_scale
+    scale = feature_length_scale(game, params, args.seed) if params.any() else 1.0
+    print("features the output layer reads, on unit-variance observations: %.3g times shorter than the "
+          "observations (--match_linear_step's multiplier)%s" % (scale, ", used below" if args.match_linear_step
+                                                                  else ""))
     rng = np.random.default_rng(12345)
     slices = layer_slices(game)
     sigmas = np.full(params.size, args.sigma)  # each parameter's sigma, as pepg keeps one per parameter
     if args.hidden_sigma is not None:
         sigmas[:slices[-1].start] = args.hidden_sigma
+    if args.match_linear_step:
+        sigmas *= scale
     names = ["hidden %d" % (i + 1) for i in range(len(slices) - 1)] + ["output"]
     shown = "%g" % args.sigma if args.hidden_sigma is None else "%g (hidden layers %g)" % (args.sigma, args.hidden_sigma)
     print("action change (rms over the episode's states of |a(p + d) - a(p)|) for d ~ N(0, sigma^2), sigma %s, on:"

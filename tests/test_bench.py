@@ -132,8 +132,12 @@ def test_mpis_measures_both_mpis_and_their_ratio():
 
 def test_hidden_stall_shows_each_layers_share_of_the_step():
     output = run_bench("hidden_stall.py", "cartpole_swingup", "--hidden", "4", "--init_gain", "1", "--pairs", "2",
-                       "--draws", "2", "--estimates", "2", timeout=60)
+                       "--draws", "2", "--estimates", "2", "--match_linear_step", timeout=60)
     assert "pepg's step from 2 independent populations" in output, output
+    # 4 tanh features of 5 observations are shorter than the observations: the multiplier is above 1.
+    shorter = re.search(r"on unit-variance observations: ([0-9.]+) times shorter than the observations "
+                        r"\(--match_linear_step's multiplier\), used below", output)
+    assert shorter and float(shorter.group(1)) > 1.2, output
     shares = [float(share) for share in re.findall(r"share of the step's squared length ([0-9.]+)", output)]
     assert len(shares) == 2 and abs(sum(shares) - 1) < 0.01, output
 

@@ -184,14 +184,15 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     assert settings.update_rule == "clipup" and settings.run_name == "bullet_hopper-h0.pepg.1.32"
     given = training.settings.parse_settings([HOPPER, "--obs_norm", "0", "--hidden", "64,32", "--learning_rate", "0.02"])
     assert (given.obs_norm, given.hidden, given.learning_rate, given.update_rule) == (False, "64,32", 0.02, "clipup")
-    assert (given.init_gain, given.hidden_sigma) == (0.5, 0.1)  # a network from --hidden: random, hidden search narrow
+    # A network from --hidden: random, its hidden search narrow, its step matched to its features' length.
+    assert (given.init_gain, given.hidden_sigma, given.match_linear_step) == (0.5, 0.1, True)
     estool_network = training.settings.parse_settings([HOPPER, "--hidden", "game"])
     assert estool_network.hidden is None and training.settings.game_of(estool_network) is config.get_game(HOPPER)
     assert estool_network.run_name == "bullet_hopper.pepg.1.32"
     # Another optimizer takes the recipe's game settings but none of its optimizer's.
     other = training.settings.parse_settings([HOPPER, "-o", "cma"])
     assert other.obs_norm and other.hidden == "0" and other.update_rule is None and other.sigma_decay is None
-    assert (other.init_gain, other.hidden_sigma) == (0.5, 1.0)
+    assert (other.init_gain, other.hidden_sigma, other.match_linear_step) == (0.5, 1.0, True)
     # The biped's recipe cancels BipedalWalker's -100 for a fall in training (a negative --fall_penalty).
     biped = training.settings.parse_settings(["biped", "-n", "2", "-t", "16"])
     assert (biped.fall_penalty, biped.sigma_init, biped.run_name) == (-100.0, 0.2, "biped-h0.pepg.1.32")
@@ -423,7 +424,7 @@ def test_hidden_sigma_narrows_the_hidden_layers_search_only(optimizer):
     assert scale.shape == (estool.param_count,) and (scale[:hidden] == 0.1).all() and (scale[hidden:] == 1).all()
     assert (config.with_network(estool, ()).sigma_scale(0.1) == 1).all()
     arguments = [HOPPER, "--hidden", "8", "--init_gain", "1", "-o", optimizer, "--sigma_init", "0.04", "-n", "2",
-                 "-t", "4"]
+                 "-t", "4", "--match_linear_step", "0"]
     for given, hidden_sigma in ((["--hidden_sigma", "0.1"], 0.004), (["--hidden_sigma", "1"], 0.04),
                                 (["--recipe", "0"], 0.04), ([], 0.004 if optimizer == "pepg" else 0.04)):
         settings = training.settings.parse_settings(arguments + given)

@@ -195,21 +195,25 @@ FEATURE_PROBE_ROWS = 1024  # unit-variance observations the start network's feat
 
 
 def linear_step_scale(settings, game, start):
-    """--match_linear_step's multiplier: sqrt(observations) / the rms length of the features the start network's
-    output layer reads, on FEATURE_PROBE_ROWS standard normal observations (what --obs_norm feeds) at step 0,
-    drawn from the run seed. A linear policy reads the observations themselves, so the multiplier makes a
-    perturbation of the output layer move the actions as far as the same perturbation of a linear policy.
-    Rounded to 3 significant digits, so that hosts whose BLAS rounds otherwise agree; 1 when the flag is off, for
-    a linear policy and for a zero start."""
+    """--match_linear_step's multiplier of sigma and the learning rate (feature_length_scale); 1 without the flag,
+    for a linear policy and for a zero start."""
     if not settings.match_linear_step or len(game.layer_shapes) == 1 or not start.any():
         return 1.0
+    return feature_length_scale(game, start, settings.seed_start)
+
+
+def feature_length_scale(game, params, run_seed):
+    """sqrt(observations) / the rms length of the features `params`'s output layer reads, on FEATURE_PROBE_ROWS
+    standard normal observations (what --obs_norm feeds) at step 0, drawn from the run seed. A linear policy reads
+    the observations themselves, so this multiplier of sigma and the step makes a perturbation of the output layer
+    move the actions as far as the same perturbation of a linear policy. Rounded to 3 significant digits, so that
+    hosts whose BLAS rounds otherwise agree."""
     policy = model_module().Model(game)
-    policy.set_model_params(start)
-    rows = np.random.default_rng(episode_job_seed(settings.seed_start, START_STREAM, 0, 1)).standard_normal(
+    policy.set_model_params(params)
+    rows = np.random.default_rng(episode_job_seed(run_seed, START_STREAM, 0, 1)).standard_normal(
         (FEATURE_PROBE_ROWS, game.input_size))
     features = policy.last_hidden_features(rows, 0)
-    scale = math.sqrt(game.input_size / np.mean(np.sum(features ** 2, axis=1)))
-    return float("%.3g" % scale)
+    return float("%.3g" % math.sqrt(game.input_size / np.mean(np.sum(features ** 2, axis=1))))
 
 
 def step_length_options(optimizer_name, options, scale):

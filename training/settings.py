@@ -70,7 +70,7 @@ class Settings:
         "help": "for a network started by --init_gain: multiply sigma and the learning rate (and their floors) by "
                 "sqrt(observations) over the rms length of the start's last hidden features on unit-variance "
                 "observations, so that a step of the output layer moves the actions as far as a linear policy's "
-                "step does (estool's 75-15 network reads features 2.6 times shorter than its inputs); 0: as given"})
+                "step does (estool's 75-15 hopper network reads features 5.24 times shorter); 0: as given"})
     weight_decay: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "L2 pull toward zero on the fitness; optimizer default if unset"})
     hidden: Optional[str] = dataclasses.field(default=None, metadata={
