@@ -248,6 +248,8 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["cartpole_swingup", "-o", "cma", "--sigma_alpha", "0"], "does not apply to -o cma; it applies to -o pepg, -o ses"),
     (["cartpole_swingup", "--init_gain", "-0.5"], "--init_gain must be from 0 to 100"),
     (["cartpole_swingup", "--init_gain", "nan"], "--init_gain must be from 0 to 100"),
+    (["bullet_hopper", "--hidden", "8", "--init_gain", "1e-5"], "features are 1.36e+05 times shorter than the "
+                                                                "observations, beyond 100: raise --init_gain"),
     (["cartpole_swingup", "-o", "pepg", "--hidden_sigma", "0"], "--hidden_sigma must be from 1e-06 to 1"),
     (["cartpole_swingup", "-o", "pepg", "--hidden_sigma", "1.5"], "--hidden_sigma must be from 1e-06 to 1"),
     (["cartpole_swingup", "-o", "cma", "--hidden_sigma", "0.1"], "does not apply to -o cma; it applies to -o pepg, "

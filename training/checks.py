@@ -14,7 +14,7 @@ import es
 import run_files
 from mpi import protocol
 from training import sinks
-from training.evolution import Evolution, new_evolution
+from training.evolution import Evolution, StepScaleError, new_evolution
 from training.settings import (INVOCATION_SETTINGS, ignored_on_resume, OPTIMIZER_OPTION_SETTINGS, SETTING_DEFAULTS, Settings, UsageError,
                                file_name, game_of, settings_from_checkpoint, value_type)
 
@@ -278,6 +278,8 @@ def first_evolution(settings, game):
     """A new run's Evolution; UsageError for settings the optimizer itself refuses (no elite in a tiny population)."""
     try:
         return new_evolution(settings, game)
+    except StepScaleError as error:
+        raise UsageError(str(error)) from None
     except ValueError as error:
         raise UsageError("-o %s: %s: change -n, -t or the optimizer's settings" % (settings.optimizer, error)) from None
 

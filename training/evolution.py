@@ -192,14 +192,25 @@ def optimizer_options(settings, game):
 # What --match_linear_step multiplies along with sigma_init, where the optimizer has it (its option or preset).
 STEP_LENGTH_OPTIONS = ("sigma_limit", "learning_rate", "learning_rate_limit")
 FEATURE_PROBE_ROWS = 1024  # unit-variance observations the start network's features are measured on
+LINEAR_STEP_SCALE_MAX = 100.0  # beyond it the start's features are all but zero (a tiny --init_gain)
+
+
+class StepScaleError(ValueError):
+    """--match_linear_step met a start whose features are all but zero."""
 
 
 def linear_step_scale(settings, game, start):
     """--match_linear_step's multiplier of sigma and the learning rate (feature_length_scale); 1 without the flag,
-    for a linear policy and for a zero start."""
+    for a linear policy and for a zero start. StepScaleError beyond LINEAR_STEP_SCALE_MAX."""
     if not settings.match_linear_step or len(game.layer_shapes) == 1 or not start.any():
         return 1.0
-    return feature_length_scale(game, start, settings.seed_start)
+    with np.errstate(divide="ignore"):
+        scale = feature_length_scale(game, start, settings.seed_start)
+    if not scale <= LINEAR_STEP_SCALE_MAX:
+        raise StepScaleError("--match_linear_step: the start's features are %.3g times shorter than the "
+                             "observations, beyond %g: raise --init_gain or give --match_linear_step 0" % (
+                                 scale, LINEAR_STEP_SCALE_MAX))
+    return scale
 
 
 def feature_length_scale(game, params, run_seed):
