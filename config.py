@@ -120,23 +120,26 @@ class Game:
         """Length of the flat parameter vector."""
         return sum(self.layer_param_counts)
 
-    def starting_params(self, gain: float, rng):
+    def starting_params(self, gain: float, rng, readout_gain: float | None = None):
         """The numpy vector where a run's search starts. A network with hidden layers starts as a random network:
-        every layer's weights, the output layer's too, drawn from N(0, gain^2 / its inputs) by rng (a numpy
-        Generator), layer by layer from the first; the biases at 0, and a noisy layer's noise at a std of
-        RANDOM_START_NOISE_STD. The output layer is drawn as well because at 0 it hides the hidden layers: a
-        perturbation of their weights would not move the actions to first order, so their part of pepg's step would
-        be noise alone (bench/hidden_stall.py; issue 26). A linear policy has no hidden layer and starts at 0 for
-        any gain. gain 0: the zero vector, estool's."""
+        every layer's weights drawn from N(0, gain^2 / its inputs) by rng (a numpy Generator), layer by layer from
+        the first, the output layer's scaled by readout_gain / gain instead (None: the same gain); the biases at 0,
+        and a noisy layer's noise at a std of RANDOM_START_NOISE_STD. With the output layer drawn, the first policy
+        acts at random and a change of a hidden weight moves the actions at once (bench/hidden_stall.py); at
+        readout_gain 0 the network starts as a linear policy does, acting nothing, its hidden layers a random
+        expansion of the inputs that the output layer's first steps make visible. A linear policy has no hidden
+        layer and starts at 0 for any gain. gain 0: the zero vector, estool's."""
         import numpy as np  # as game_from_env_id does: listing the games (python config.py) needs no numpy
 
         params = np.zeros(self.param_count)
         if gain and len(self.layer_shapes) > 1:
             layer_starts = np.cumsum((0,) + self.layer_param_counts)
             start_log_std = (math.log(RANDOM_START_NOISE_STD) - self.noise_bias) / NOISE_LOG_STD_FACTOR
+            last = len(self.layer_shapes) - 1
             for index, ((inputs, outputs), start) in enumerate(zip(self.layer_shapes, layer_starts)):
-                weights = rng.standard_normal(inputs * outputs)
-                params[start:start + inputs * outputs] = weights * (gain / math.sqrt(inputs))
+                weights = rng.standard_normal(inputs * outputs)  # drawn whatever the readout's gain: one stream
+                layer_gain = readout_gain if index == last and readout_gain is not None else gain
+                params[start:start + inputs * outputs] = weights * (layer_gain / math.sqrt(inputs))
                 if self.layer_is_noisy(index):
                     noise_start = start + inputs * outputs + outputs
                     params[noise_start:noise_start + outputs] = start_log_std

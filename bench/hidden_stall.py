@@ -4,7 +4,7 @@
     python bench/hidden_stall.py bullet_hopper --hidden 16 --init_gain 1 --normalization FILE.json
 
 FILE.json is a parameter file train.py wrote (its network and observation normalization are used); without
-one, the search's start for --hidden/--init_gain (config.Game.starting_params, the run seed's draw) is taken,
+one, the search's start for --hidden/--init_gain/--readout_gain (config.Game.starting_params, the run seed's draw) is taken,
 with the normalization of --normalization FILE.json (or raw observations). Prints, for that vector:
 
 - the mean policy's training episode (seed 0's first job): its length and its training fitness (the reward
@@ -76,6 +76,7 @@ def main(argv=None):
     parser.add_argument("file", nargs="?")
     parser.add_argument("--hidden", type=int, nargs="*", help="hidden sizes of the start (without FILE)")
     parser.add_argument("--init_gain", type=float, default=0.0)
+    parser.add_argument("--readout_gain", type=float, help="the output layer's gain in the start (default: --init_gain)")
     parser.add_argument("--normalization", help="a file whose observation normalization the start is shown")
     parser.add_argument("--sigma", type=float, default=0.04)
     parser.add_argument("--hidden_sigma", type=float, help="the hidden layers' sigma (default: --sigma)")
@@ -97,7 +98,7 @@ def main(argv=None):
         from training.evolution import START_STREAM
         from training.evolution import episode_job_seed
         params = game.starting_params(args.init_gain, np.random.default_rng(episode_job_seed(args.seed, START_STREAM,
-                                                                                             0, 0)))
+                                                                                             0, 0)), args.readout_gain)
         if args.normalization:
             normalization = model.load_param_file(args.normalization, config.get_game(args.game)).observation_normalization
     policy = model.make_model(game)

@@ -248,6 +248,7 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["cartpole_swingup", "-o", "cma", "--sigma_alpha", "0"], "does not apply to -o cma; it applies to -o pepg, -o ses"),
     (["cartpole_swingup", "--init_gain", "-0.5"], "--init_gain must be from 0 to 100"),
     (["cartpole_swingup", "--init_gain", "nan"], "--init_gain must be from 0 to 100"),
+    (["cartpole_swingup", "--readout_gain", "-1"], "--readout_gain must be from 0 to 100"),
     (["bullet_hopper", "--hidden", "8", "--init_gain", "1e-5"], "features are 1.36e+05 times shorter than the "
                                                                 "observations, beyond 100: raise --init_gain"),
     (["cartpole_swingup", "-o", "pepg", "--hidden_sigma", "0"], "--hidden_sigma must be from 1e-06 to 1"),
@@ -373,6 +374,12 @@ def test_a_random_start_draws_every_layers_weights_and_from_the_run_seed_alone()
     moved[0] += 0.1
     policy.set_model_params(moved)
     assert not np.array_equal(policy.forward(states, 0), actions)
+    # --readout_gain 0: the same hidden weights, the output layer at 0, so the first policy acts nothing.
+    quiet = game.starting_params(2.0, np.random.default_rng(5), 0.0)
+    hidden_count = 16 * 8 + 8 + 8 * 4 + 4
+    assert np.array_equal(quiet[:hidden_count], start[:hidden_count]) and not quiet[hidden_count:].any()
+    policy.set_model_params(quiet)
+    assert not policy.forward(states, 0).any()
     # A linear policy has nothing to draw.
     assert not config.with_network(config.get_game(HOPPER), ()).starting_params(1.0, np.random.default_rng(5)).any()
     # estool's hopper network (75, 15) evolves its output noise: a random start gives it a small std, the zero

@@ -192,7 +192,7 @@ ALLOWED = {
     **{name: Allowed(*LEARNING_RATE_RANGE, "from %g to %g" % LEARNING_RATE_RANGE)
        for name in ("learning_rate", "learning_rate_limit")},
     "sigma_init": Allowed(*SIGMA_INIT_RANGE, "from %g to %g" % SIGMA_INIT_RANGE),
-    "init_gain": Allowed(0, INIT_GAIN_MAX, "from 0 to %g" % INIT_GAIN_MAX),
+    **{name: Allowed(0, INIT_GAIN_MAX, "from 0 to %g" % INIT_GAIN_MAX) for name in ("init_gain", "readout_gain")},
     "hidden_sigma": Allowed(HIDDEN_SIGMA_MIN, 1, "from %g to 1" % HIDDEN_SIGMA_MIN),
     "top_directions": Allowed(0, 1, "a share in (0, 1]", low_open=True),
     "sigma_alpha": Allowed(0, 1, "from 0 to 1"),

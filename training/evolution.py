@@ -240,7 +240,8 @@ def step_length_options(optimizer_name, options, scale):
 
 def new_evolution(settings, game):
     start = game.starting_params(
-        settings.init_gain, np.random.default_rng(episode_job_seed(settings.seed_start, START_STREAM, 0, 0)))
+        settings.init_gain, np.random.default_rng(episode_job_seed(settings.seed_start, START_STREAM, 0, 0)),
+        settings.readout_gain)
     scale = linear_step_scale(settings, game, start)
     options = optimizer_options(settings, game)
     if scale != 1.0:

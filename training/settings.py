@@ -62,6 +62,9 @@ class Settings:
         "help": "start a network with hidden layers as a random network: every layer's weights, the output "
                 "layer's too, at N(0, GAIN^2 / its inputs), drawn from the run seed, the biases at 0; 0: every "
                 "parameter at 0, as estool (a linear policy starts at 0 whatever the gain)"})
+    readout_gain: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "the output layer's gain in --init_gain's random start; 0: the network starts acting nothing, as a "
+                "linear policy does, on random hidden features; --init_gain's if unset"})
     hidden_sigma: float = dataclasses.field(default=1.0, metadata={
         "help": "the hidden layers' starting sigma as a share of --sigma_init (pepg, ses, snes; the output layer "
                 "keeps --sigma_init): below 1 their part of each step shrinks, which is mostly noise while the "
