@@ -318,7 +318,8 @@ def test_normalised_history_does_not_depend_on_the_layout(tmp_path):
 @pytest.mark.slow
 def test_normalised_resume_equals_the_uninterrupted_run_and_counts_steps(tmp_path):
     run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--generations", "5"], tmp_path / "straight")
-    run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--generations", "2"], tmp_path / "resumed")
+    # Started with --fresh (as bench/learning.py starts its runs), which the checkpoint keeps: resumed all the same.
+    run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--generations", "2", "--fresh"], tmp_path / "resumed")
     run_train(HOPPER_QUICK + ["-n", "4", "-t", "2", "--generations", "5", "--resume"], tmp_path / "resumed")
     assert hopper_history(tmp_path / "straight") == hopper_history(tmp_path / "resumed")
     straight = load(tmp_path / "straight", HOPPER_RUN, ".json")

@@ -328,7 +328,8 @@ def load_resume_point(checkpoint, command_settings):
         raise UsageError(str(error)) from None
     invocation = {name: getattr(command_settings, name) for name in INVOCATION_SETTINGS}
     try:
-        settings = settings_from_checkpoint(saved["settings"], resume=True, **invocation)
+        # A run started with --fresh is resumed all the same: its checkpoint says fresh, the resume is not.
+        settings = settings_from_checkpoint(saved["settings"], resume=True, fresh=False, **invocation)
     except TypeError as error:  # a setting without a default (the game) is missing, or one is of another kind
         raise UsageError("%s does not hold valid settings (%s): start over with --fresh" % (
             checkpoint, cli.shortened(str(error)))) from None
