@@ -238,32 +238,35 @@ def _estool_games() -> tuple[Game, ...]:
     )
 
 
+# How a recipe starts and searches a network given with --hidden (or --hidden game): a random start (--init_gain 0.5)
+# whose step is matched to the length of the features its output layer reads (--match_linear_step), its hidden layers
+# searched at a tenth of the output layer's sigma (--hidden_sigma 0.1, pepg's option). None of the three changes a
+# linear policy's run. Measured on the hopper: estool's 75-15 network 2278.7 and 2252.6 at 5 M steps, a layer of 64
+# 2079.5 at 1.5 M on seed 0 (seed 1 stalled); and on the ant's estool network (docs/results.md).
+_NETWORK_START = types.MappingProxyType({"init_gain": 0.5, "match_linear_step": True})
+_NETWORK_SEARCH = types.MappingProxyType({"hidden_sigma": 0.1})
+
 # The ant: standing still (the alive bonus) is its local optimum, so the bonus becomes a penalty for a fall,
 # training episodes stop at 300 steps and the progress term counts 3 times, back to 1 over generations 25-62;
 # measured at population 128 (`-n 2 -t 64`).
 _ANT_RECIPE = types.MappingProxyType({
     "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, "fall_penalty": 200.0,
     "train_max_steps": 300, "progress_weight": 3.0, "progress_weight_final": 1.0, "progress_anneal_start": 25,
-    "progress_anneal_end": 62,
+    "progress_anneal_end": 62, **_NETWORK_START,
     "optimizer_settings": types.MappingProxyType({
         "update_rule": "clipup", "learning_rate": 0.03, "sigma_init": 0.04, "sigma_decay": 1.0,
-        "weight_decay": 0.0}),
+        "weight_decay": 0.0, **_NETWORK_SEARCH}),
 })
 
 # Training defaults that measured best for a game (bench/learning.py; the README's results table).
 # train.py takes each value unless the command line gives that flag; the optimizer_settings apply
 # only when the run's optimizer is the recipe's.
 TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
-    # A network given with --hidden starts as a random network (--init_gain 0.5) whose hidden layers search at a
-    # tenth of the output layer's sigma (--hidden_sigma 0.1), its sigma and learning rate matched to the length of
-    # the features its output layer reads (--match_linear_step; docs/results.md). None of the three changes the
-    # linear policy's runs.
     "bullet_hopper": types.MappingProxyType({
-        "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, "init_gain": 0.5,
-        "match_linear_step": True,
+        "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, **_NETWORK_START,
         "optimizer_settings": types.MappingProxyType({
             "update_rule": "clipup", "learning_rate": 0.0075, "sigma_init": 0.04, "sigma_decay": 1.0,
-            "weight_decay": 0.0, "hidden_sigma": 0.1}),
+            "weight_decay": 0.0, **_NETWORK_SEARCH}),
     }),
     "AntBulletEnv-v0": _ANT_RECIPE,
     # The named ant trains the same linear policy without estool's t/1000 input: its training episodes stop at 300

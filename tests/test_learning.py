@@ -186,7 +186,7 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     assert (given.obs_norm, given.hidden, given.learning_rate, given.update_rule) == (False, "64,32", 0.02, "clipup")
     # A network from --hidden: random, its hidden search narrow, its step matched to its features' length.
     assert (given.init_gain, given.hidden_sigma, given.match_linear_step) == (0.5, 0.1, True)
-    estool_network = training.settings.parse_settings([HOPPER, "--hidden", "game"])
+    estool_network = hopper_network = training.settings.parse_settings([HOPPER, "--hidden", "game"])
     assert estool_network.hidden is None and training.settings.game_of(estool_network) is config.get_game(HOPPER)
     assert estool_network.run_name == "bullet_hopper.pepg.1.32"
     # Another optimizer takes the recipe's game settings but none of its optimizer's.
@@ -209,6 +209,9 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
         ["AntBulletEnv-v0", "-n", "2", "-t", "64"])
     assert ant.run_name == "bullet_ant-h0-notime.pepg.1.128" and training.settings.game_of(ant).time_factor == 0
     assert (ant.sigma_init, ant_by_id.sigma_init) == (0.03, 0.04)
+    # A network on the ant starts and searches as on the hopper.
+    assert (ant.init_gain, ant.match_linear_step, ant.hidden_sigma) == (0.5, True, 0.1) == (
+        hopper_network.init_gain, hopper_network.match_linear_step, hopper_network.hidden_sigma)
     assert dataclasses.replace(ant, game="AntBulletEnv-v0", time_input=None, sigma_init=0.04) == ant_by_id
 
 
