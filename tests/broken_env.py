@@ -3,10 +3,14 @@
 `python train.py tests.broken_env:BrokenAfterSteps-v0` imports this module, which registers the ids.
 """
 
+import os
 import time
 
 import gymnasium
 import numpy as np
+
+
+HANG_DIR_VARIABLE = "TRAIN_TEST_HANG_DIR"
 
 
 class StepCountingEnv(gymnasium.Env):
@@ -30,10 +34,13 @@ class BrokenAfterSteps(StepCountingEnv):
 
 
 class HangsInStep(StepCountingEnv):
-    """Never returns from its fourth step, like a simulator stuck in C code."""
+    """Never returns from its fourth step, like a simulator stuck in C code. With HANG_DIR_VARIABLE set, it first
+    leaves a file named by its pid in that directory, so a test knows when a worker is stuck."""
 
     def step(self, action):
         self.steps += 1
+        if self.steps > 3 and os.environ.get(HANG_DIR_VARIABLE):
+            open(os.path.join(os.environ[HANG_DIR_VARIABLE], str(os.getpid())), "w").close()
         while self.steps > 3:
             time.sleep(1.0)
         return np.zeros(2, np.float32), 0.0, False, False, {}

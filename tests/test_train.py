@@ -8,6 +8,8 @@ import time
 
 import pytest
 
+import broken_env
+
 from conftest import (MPIRUN, MPIRUN_ONE_RANK, ROOT, comparable, descendants, load, rank_says, run_train,
                       start_train, train_command)
 import mpi.protocol
@@ -419,8 +421,14 @@ def test_a_worker_failing_early_in_a_generation_keeps_the_one_before(tmp_path):
 
 @pytest.mark.slow
 def test_a_stop_signal_ends_a_run_whose_worker_hangs(tmp_path):
-    process = start_train(["tests.broken_env:HangsInStep-v0", "-n", "2", "-t", "2"], tmp_path)
-    time.sleep(4)  # started, and both workers stuck in their first episode
+    stuck = tmp_path / "stuck"
+    stuck.mkdir()
+    process = start_train(["tests.broken_env:HangsInStep-v0", "-n", "2", "-t", "2"], tmp_path / "log",
+                          env=dict(os.environ, **{broken_env.HANG_DIR_VARIABLE: str(stuck)}))
+    deadline = time.monotonic() + 60  # a loaded machine takes a while to start the ranks
+    while len(os.listdir(stuck)) < 2 and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.2)
+    assert len(os.listdir(stuck)) == 2, "the two workers did not get stuck in their first episode"
     process.send_signal(signal.SIGTERM)
     started = time.monotonic()
     _, stderr = process.communicate(timeout=60)
