@@ -242,7 +242,7 @@ def _estool_games() -> tuple[Game, ...]:
 # whose step is matched to the length of the features its output layer reads (--match_linear_step), its hidden layers
 # searched at a tenth of the output layer's sigma (--hidden_sigma 0.1, pepg's option). None of the three changes a
 # linear policy's run. Measured on the hopper: estool's 75-15 network 2278.7 and 2252.6 at 5 M steps, a layer of 64
-# 2079.5 at 1.5 M on seed 0 (seed 1 stalled); and on the ant's estool network (docs/results.md).
+# 2079.5 at 1.5 M on seed 0 (seed 1 stalled); the ant's estool network walks (1518.5 at 5 M, seed 0; docs/results.md).
 _NETWORK_START = types.MappingProxyType({"init_gain": 0.5, "match_linear_step": True})
 _NETWORK_SEARCH = types.MappingProxyType({"hidden_sigma": 0.1})
 

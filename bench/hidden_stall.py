@@ -4,8 +4,8 @@
     python bench/hidden_stall.py bullet_hopper --hidden 16 --init_gain 1 --normalization FILE.json
 
 FILE.json is a parameter file train.py wrote (its network and observation normalization are used); without
-one, the search's start for --hidden/--init_gain/--readout_gain (config.Game.starting_params, the run seed's draw) is taken,
-with the normalization of --normalization FILE.json (or raw observations). Prints, for that vector:
+one, the search's start for --hidden/--init_gain/--readout_gain (config.Game.starting_params, the run seed's draw)
+is taken, with the normalization of --normalization FILE.json (or raw observations). Prints, for that vector:
 
 - the mean policy's training episode (seed 0's first job): its length and its training fitness (the reward
   without the alive bonus);
@@ -76,7 +76,8 @@ def main(argv=None):
     parser.add_argument("file", nargs="?")
     parser.add_argument("--hidden", type=int, nargs="*", help="hidden sizes of the start (without FILE)")
     parser.add_argument("--init_gain", type=float, default=0.0)
-    parser.add_argument("--readout_gain", type=float, help="the output layer's gain in the start (default: --init_gain)")
+    parser.add_argument("--readout_gain", type=float,
+                        help="the output layer's gain in the start (default: --init_gain)")
     parser.add_argument("--normalization", help="a file whose observation normalization the start is shown")
     parser.add_argument("--sigma", type=float, default=0.04)
     parser.add_argument("--hidden_sigma", type=float, help="the hidden layers' sigma (default: --sigma)")
