@@ -218,7 +218,7 @@ def feature_length_scale(game, params, run_seed):
     standard normal observations (what --obs_norm feeds) at step 0, drawn from the run seed. A linear policy reads
     the observations themselves, so this multiplier of sigma and the step makes a perturbation of the output layer
     move the actions as far as the same perturbation of a linear policy. Rounded to 3 significant digits, so that
-    hosts whose BLAS rounds otherwise agree."""
+    hosts whose BLAS rounds the probe differently all but surely agree."""
     policy = model_module().Model(game)
     policy.set_model_params(params)
     rows = np.random.default_rng(episode_job_seed(run_seed, START_STREAM, 0, 1)).standard_normal(
