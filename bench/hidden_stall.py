@@ -125,7 +125,7 @@ def main(argv=None):
                                                                            np.abs(rows).max()))
 
     from training.evolution import feature_length_scale
-    scale = feature_length_scale(game, params, args.seed) if params.any() else 1.0
+    scale = feature_length_scale(game, params, args.seed)
     print("features the output layer reads, on unit-variance observations: %.3g times shorter than the "
           "observations (--match_linear_step's multiplier)%s" % (scale, ", used below" if args.match_linear_step
                                                                   else ""))

@@ -456,8 +456,7 @@ def test_match_linear_step_scales_sigma_and_the_learning_rate_by_the_length_of_t
     length of the features the start's output layer reads, on standard normal observations at step 0; 1 for a
     linear policy, a zero start and without the flag; cma scales its sigma only."""
     arguments = [HOPPER, "--hidden", "game", "-n", "2", "-t", "4", "--match_linear_step", "1"]
-    settings = training.settings.parse_settings(arguments)
-    game = training.settings.game_of(settings)
+    settings, game = settings_and_game(arguments)
     start = game.starting_params(settings.init_gain, np.random.default_rng(
         training.evolution.episode_job_seed(0, training.evolution.START_STREAM, 0, 0)))
     rows = np.random.default_rng(training.evolution.episode_job_seed(0, training.evolution.START_STREAM, 0, 1)
@@ -472,20 +471,20 @@ def test_match_linear_step_scales_sigma_and_the_learning_rate_by_the_length_of_t
     assert pepg.sigma_limit == pytest.approx(0.02 * scale)  # pepg's preset floor
     assert np.allclose(pepg.sigma[:16 * 75 + 75 + 75 * 15 + 15], 0.004 * scale) and np.allclose(pepg.sigma[-48:],
                                                                                                 0.04 * scale)
-    cma = training.evolution.new_evolution(*both(arguments + ["-o", "cma"])).optimizer
+    cma = training.evolution.new_evolution(*settings_and_game(arguments + ["-o", "cma"])).optimizer
     assert cma.sigma_init == pytest.approx(0.1 * scale)
     policy = model.make_model(game)
     policy.set_model_params(start)
     assert np.allclose(policy.last_hidden_features(rows[:5], 0), features[:5])
     for other in (["--match_linear_step", "0"], ["--init_gain", "0"], ["--hidden", "0"]):
-        settings, game = both(arguments + other)
+        settings, game = settings_and_game(arguments + other)
         optimizer = training.evolution.new_evolution(settings, game).optimizer
         assert optimizer.learning_rate == 0.0075 and optimizer.sigma.max() == 0.04, other
     linear = model.make_model(config.with_network(config.get_game(HOPPER), ()))  # its input rows, time included
     assert np.array_equal(linear.last_hidden_features(rows[:2], 500), np.hstack([rows[:2], [[0.5], [0.5]]]))
 
 
-def both(arguments):
+def settings_and_game(arguments):
     settings = training.settings.parse_settings(arguments)
     return settings, training.settings.game_of(settings)
 

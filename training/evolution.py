@@ -202,7 +202,7 @@ class StepScaleError(ValueError):
 def linear_step_scale(settings, game, start):
     """--match_linear_step's multiplier of sigma and the learning rate (feature_length_scale); 1 without the flag,
     for a linear policy and for a zero start. StepScaleError beyond LINEAR_STEP_SCALE_MAX."""
-    if not settings.match_linear_step or len(game.layer_shapes) == 1 or not start.any():
+    if not settings.match_linear_step:
         return 1.0
     with np.errstate(divide="ignore"):
         scale = feature_length_scale(game, start, settings.seed_start)
@@ -218,7 +218,9 @@ def feature_length_scale(game, params, run_seed):
     standard normal observations (what --obs_norm feeds) at step 0, drawn from the run seed. A linear policy reads
     the observations themselves, so this multiplier of sigma and the step makes a perturbation of the output layer
     move the actions as far as the same perturbation of a linear policy. Rounded to 3 significant digits, so that
-    hosts whose BLAS rounds the probe differently all but surely agree."""
+    hosts whose BLAS rounds the probe differently all but surely agree. 1 for a linear policy and a zero start."""
+    if len(game.layer_shapes) == 1 or not params.any():
+        return 1.0
     policy = model_module().Model(game)
     policy.set_model_params(params)
     rows = np.random.default_rng(episode_job_seed(run_seed, START_STREAM, 0, 1)).standard_normal(
