@@ -10,6 +10,9 @@ evaluated (`.best.json`) are replayed on `--episodes` fresh episodes (seeds neve
 training) with the environment's own reward. Prints per seed: the replayed means, the training
 steps, the wall time and the training steps per second; then the mean over seeds. The PNG
 shows the evaluations of the mean (and the population's mean fitness) against training steps.
+
+`--resume` continues each seed's run from its checkpoint under `--out` (a run stopped by Ctrl-C, or one
+taken on to a larger `--steps`) instead of starting it over; the wall time printed is then this call's.
 """
 
 import argparse
@@ -97,6 +100,7 @@ def main(argv=None):
     parser.add_argument("--episodes", type=int, default=20, help="fresh episodes per replay")
     parser.add_argument("--out", default=os.path.join(ROOT, "log", "learning"), help="where the runs' logs go")
     parser.add_argument("--png", help="learning-curve PNG (default: OUT/GAME.learning.png)")
+    parser.add_argument("--resume", action="store_true", help="continue each seed's run from its checkpoint in OUT")
     argv = sys.argv[1:] if argv is None else list(argv)
     split = argv.index("--") if "--" in argv else len(argv)
     args = parser.parse_args(argv[:split])
@@ -109,7 +113,7 @@ def main(argv=None):
     for seed in args.seeds:
         log_dir = os.path.join(args.out, "%s.seed%d" % (args.game, seed))
         command = [sys.executable, os.path.join(ROOT, "train.py")] + train_arguments + [
-            "-s", str(seed), "--steps", str(args.steps), "--log_dir", log_dir, "--fresh"]
+            "-s", str(seed), "--steps", str(args.steps), "--log_dir", log_dir, "--resume" if args.resume else "--fresh"]
         started = time.monotonic()
         subprocess.run(command, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
         wall_s = time.monotonic() - started

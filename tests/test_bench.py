@@ -4,6 +4,7 @@ Their figures are checked only where a figure does not depend on the machine's s
 bytes a worker receives); timings are only checked for being there.
 """
 
+import json
 import os
 import re
 import subprocess
@@ -81,6 +82,15 @@ def test_learning_reports_every_seed_and_draws_its_curve(tmp_path):
     assert [row[0] for row in rows] == ["0", "1"]
     assert all(int(row[3]) >= 600 for row in rows)  # the budget was spent, in training steps
     assert png.stat().st_size > 10_000 and "learning curves: %s" % png in output
+    # --resume takes seed 0's run on to a larger budget from its checkpoint: the rows it had stay, more follow.
+    history = next((tmp_path / "bullet_hopper.seed0").glob("*.hist.json"))
+    rows_before = json.loads(history.read_text())["rows"]
+    output = run_bench("learning.py", "bullet_hopper", "--steps", "1200", "--seeds", "0", "--episodes", "2",
+                       "--out", str(tmp_path), "--png", str(png), "--resume", "--", "-n", "1", "-t", "4",
+                       "--eval_steps", "2", "--eval_episodes", "2")
+    rows_after = json.loads(history.read_text())["rows"]
+    assert int(table_rows(output, r"\s+\d+\s+-?[0-9.]+\s")[0][3]) >= 1200
+    assert len(rows_after) > len(rows_before) and rows_after[:len(rows_before)] == rows_before
 
 
 @pytest.mark.slow

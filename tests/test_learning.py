@@ -517,6 +517,12 @@ def test_steps_budget_stops_the_run_and_a_resume_counts_the_steps_it_has(tmp_pat
     again = run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--steps", "1500", "--resume"], tmp_path)
     assert "training steps taken" in again.stdout
     assert len(load(tmp_path, HOPPER_RUN, ".hist.json")["rows"]) == len(totals)  # nothing left to do
+    # --steps is the resume's own, as --generations is: a larger budget takes the run on from where it stopped.
+    further = run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--steps", "3000", "--resume"], tmp_path)
+    assert "training steps taken (--steps 3000)" in further.stdout and "is ignored" not in further.stdout
+    history = load(tmp_path, HOPPER_RUN, ".hist.json")
+    longer = [row[history["columns"].index("train_steps_total")] for row in history["rows"]]
+    assert longer[:len(totals)] == totals and longer[-1] >= 3000 > longer[-2]
 
 
 def replay(game, path, *extra):

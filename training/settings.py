@@ -250,7 +250,7 @@ def game_of(settings):
 
 # What a resume takes from its own command line; everything else comes from the checkpoint.
 # The layout (-n, -t) is the command's too: the launcher started its ranks, and n x t is in the run's name.
-INVOCATION_SETTINGS = ("num_worker", "num_worker_trial", "generations", "target", "time_limit", "job_timeout",
+INVOCATION_SETTINGS = ("num_worker", "num_worker_trial", "generations", "steps", "target", "time_limit", "job_timeout",
                        "silence_timeout",
                        "log_dir", "restarts", "logger", "hostfile")
 
