@@ -974,11 +974,15 @@ OPTIMIZERS = {spec.name: spec for spec in (
 
 OPTIMIZER_NAMES = tuple(OPTIMIZERS)
 
+# The settings that are lengths in parameter space: make_optimizer's step_scale multiplies each one it has.
+STEP_LENGTH_SETTINGS = ("sigma_init", "sigma_limit", "learning_rate", "learning_rate_limit")
 
-def make_optimizer(name, num_params, popsize, sigma_init=0.10, seed=None, weight_decay=None,
+
+def make_optimizer(name, num_params, popsize, sigma_init=0.10, seed=None, weight_decay=None, step_scale=1.0,
                    **options):
     """Build the optimizer OPTIMIZERS[name] with its presets (estool's train.py settings);
-    ``options`` override any of them.  sigma_init defaults to estool's 0.10.
+    ``options`` override any of them.  sigma_init defaults to estool's 0.10.  ``step_scale`` multiplies
+    every STEP_LENGTH_SETTINGS value, given or preset, so that the search and its steps are that much longer.
 
     PEPG and OpenES rank their fitness; PEPG uses the average baseline (an even popsize) and
     OpenES and SNES mirrored sampling (an even popsize).  estool's train.py gave ses an
@@ -991,4 +995,8 @@ def make_optimizer(name, num_params, popsize, sigma_init=0.10, seed=None, weight
     if weight_decay is not None:
         settings["weight_decay"] = weight_decay
     settings.update(options)
+    if step_scale != 1.0:
+        for key in STEP_LENGTH_SETTINGS:
+            if settings.get(key) is not None:
+                settings[key] = settings[key] * step_scale
     return optimizer_class(num_params, **settings)

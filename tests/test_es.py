@@ -478,3 +478,18 @@ def test_a_pepg_pickled_before_top_directions_existed_follows_every_pair():
         optimizer.tell(fitness)
     np.testing.assert_array_equal(older.current_param(), solver.current_param())
     assert "top_directions" not in vars(older) and older.top_pairs == 4
+
+
+@pytest.mark.parametrize("name", es.OPTIMIZER_NAMES)
+def test_step_scale_lengthens_every_step_length_setting_given_or_preset_and_nothing_else(name):
+    plain = es.make_optimizer(name, 6, 20, sigma_init=0.2, seed=3)
+    scaled = es.make_optimizer(name, 6, 20, sigma_init=0.2, seed=3, step_scale=2.5)
+    lengths = ["sigma_init"] + [key for key in es.STEP_LENGTH_SETTINGS if key in es.OPTIMIZERS[name].presets]
+    for key in lengths:
+        assert getattr(scaled, key) == pytest.approx(2.5 * getattr(plain, key)), key
+    others = {key: value for key, value in vars(plain).items()  # the current sigma starts at sigma_init
+              if key not in lengths + ["sigma"] and isinstance(value, (int, float, bool, str))}
+    assert others == {key: vars(scaled)[key] for key in others}
+    if name == "pepg":  # a rate given, not preset, is lengthened too
+        given = es.make_optimizer(name, 6, 8, step_scale=2.5, learning_rate=0.04)
+        assert (given.learning_rate, given.sigma_limit) == (pytest.approx(0.1), pytest.approx(0.05))

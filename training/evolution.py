@@ -189,8 +189,6 @@ def optimizer_options(settings, game):
     return options
 
 
-# What --match_linear_step multiplies along with sigma_init, where the optimizer has it (its option or preset).
-STEP_LENGTH_OPTIONS = ("sigma_limit", "learning_rate", "learning_rate_limit")
 FEATURE_PROBE_ROWS = 1024  # unit-variance observations the start network's features are measured on
 LINEAR_STEP_SCALE_MAX = 100.0  # beyond it the start's features are all but zero (a tiny --init_gain)
 
@@ -229,28 +227,15 @@ def feature_length_scale(game, params, run_seed):
     return float("%.3g" % math.sqrt(game.input_size / np.mean(np.sum(features ** 2, axis=1))))
 
 
-def step_length_options(optimizer_name, options, scale):
-    """`options` with STEP_LENGTH_OPTIONS multiplied by `scale`, taken from the optimizer's presets where not given."""
-    presets = es.OPTIMIZERS[optimizer_name].presets
-    scaled = dict(options)
-    for name in STEP_LENGTH_OPTIONS:
-        value = options.get(name, presets.get(name))
-        if value is not None:
-            scaled[name] = value * scale
-    return scaled
-
-
 def new_evolution(settings, game):
     start = game.starting_params(
         settings.init_gain, np.random.default_rng(episode_job_seed(settings.seed_start, START_STREAM, 0, 0)),
         settings.readout_gain)
-    scale = linear_step_scale(settings, game, start)
-    options = optimizer_options(settings, game)
-    if scale != 1.0:
-        options = step_length_options(settings.optimizer, options, scale)
     optimizer = es.make_optimizer(settings.optimizer, game.param_count, settings.popsize,
-                                  sigma_init=settings.sigma_init * scale, seed=settings.seed_start,
-                                  weight_decay=settings.weight_decay, x0=start, **options)
+                                  sigma_init=settings.sigma_init, seed=settings.seed_start,
+                                  weight_decay=settings.weight_decay, x0=start,
+                                  step_scale=linear_step_scale(settings, game, start),
+                                  **optimizer_options(settings, game))
     return Evolution(optimizer, game.input_size if settings.obs_norm else None)
 
 
