@@ -511,8 +511,7 @@ def test_hidden_sigma_and_a_matched_step_keep_one_history_for_every_layout_and_a
 def test_steps_budget_stops_the_run_and_a_resume_counts_the_steps_it_has(tmp_path):
     first = run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--steps", "1500"], tmp_path)
     assert "training steps taken (--steps 1500)" in first.stdout
-    history = load(tmp_path, HOPPER_RUN, ".hist.json")
-    totals = [row[history["columns"].index("train_steps_total")] for row in history["rows"]]
+    totals = train_steps_totals(tmp_path)
     assert totals[-1] >= 1500 > totals[-2]
     again = run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--steps", "1500", "--resume"], tmp_path)
     assert "training steps taken" in again.stdout
@@ -520,9 +519,14 @@ def test_steps_budget_stops_the_run_and_a_resume_counts_the_steps_it_has(tmp_pat
     # --steps is the resume's own, as --generations is: a larger budget takes the run on from where it stopped.
     further = run_train(HOPPER_QUICK + ["-n", "2", "-t", "4", "--steps", "3000", "--resume"], tmp_path)
     assert "training steps taken (--steps 3000)" in further.stdout and "is ignored" not in further.stdout
-    history = load(tmp_path, HOPPER_RUN, ".hist.json")
-    longer = [row[history["columns"].index("train_steps_total")] for row in history["rows"]]
+    longer = train_steps_totals(tmp_path)
     assert longer[:len(totals)] == totals and longer[-1] >= 3000 > longer[-2]
+
+
+def train_steps_totals(log_dir):
+    """The hopper run's training steps so far, after each generation of its history."""
+    history = load(log_dir, HOPPER_RUN, ".hist.json")
+    return [row[history["columns"].index("train_steps_total")] for row in history["rows"]]
 
 
 def replay(game, path, *extra):
