@@ -395,6 +395,14 @@ class EvolutionStrategy:
             raise IndexError(f"candidate index {index} outside 0..{self.popsize - 1}")
         return self._rebuild(index)
 
+    def mirror_row(self, index):
+        """The first row of the mirrored pair row ``index`` is in (the rows mean + e and mean - e of one noise
+        vector); ``index`` itself for a row without a mirror. The construction's arguments fix it: no state."""
+        index = operator.index(index)
+        if not 0 <= index < self.popsize:
+            raise IndexError(f"row index {index} outside 0..{self.popsize - 1}")
+        return self._mirror_row(index)
+
     def population_basis(self):
         """Arrays the pending population is computed from, element by element (exactly rounded operations,
         so equal arrays give the same population on any machine): a digest of them tells two replicas'
@@ -482,6 +490,9 @@ class EvolutionStrategy:
 
     def _rebuild(self, index):
         raise NotImplementedError
+
+    def _mirror_row(self, index):
+        return index  # no mirrors (CMA-ES: pycma mirrors only populations below 6, and then not row by row)
 
     def _update(self, fitness, finite):
         """Move the distribution. ``fitness`` is finite throughout: rows outside the ``finite``
@@ -645,6 +656,9 @@ class OpenES(MeanCentredStrategy):
     def _basis(self):
         return self.mu, np.array([self.sigma]), self._noise[:self._num_streams()]  # the mirrored rows negate these
 
+    def _mirror_row(self, index):
+        return index % self._num_streams()
+
     def _rebuild(self, index):
         stream = index % self._num_streams()
         noise = _row_generator(self.generation_seed, stream).standard_normal(self.num_params)
@@ -729,6 +743,10 @@ class PEPG(MeanCentredStrategy):
 
     def _basis(self):
         return self.mu, self._noise  # rows: [mu,] mu + epsilon, mu - epsilon
+
+    def _mirror_row(self, index):
+        pair_row = index - self._row_offset()
+        return index if pair_row < 0 else self._row_offset() + pair_row % self.batch_size
 
     def _rebuild(self, index):
         pair_row = index - self._row_offset()
@@ -828,6 +846,9 @@ class SNES(EvolutionStrategy):
 
     def _basis(self):
         return self.mu, self.sigma, self._noise[:self.popsize // 2]  # the mirrored rows negate these
+
+    def _mirror_row(self, index):
+        return index % (self.popsize // 2)
 
     def _rebuild(self, index):
         pair = index % (self.popsize // 2)

@@ -56,7 +56,7 @@ def master(channel, args):
                                         args.observation_size or None)
             for rank in worker_ranks:
                 channel.send(mpi.protocol.Start(settings, evolution.state()), rank)
-            dispatcher = training.dispatcher.JobDispatcher(channel, worker_ranks, settings)
+            dispatcher = training.dispatcher.JobDispatcher(channel, worker_ranks, settings, evolution.optimizer)
             for _ in range(args.generations):
                 dispatcher.start(training.jobs.plan_jobs(settings, evolution), None)
                 outcome = training.dispatcher.summarise(settings, dispatcher.finish(lambda: False))

@@ -308,6 +308,29 @@ def test_candidate_for_pepg_average_baseline_and_plain_openes():
         assert np.array_equal(rebuilt, solutions)
 
 
+MIRRORING = {"pepg", "pepg_top", "ses", "openes", "snes"}
+
+
+@pytest.mark.parametrize("name", sorted(FACTORIES))
+def test_mirror_row_names_the_first_row_of_each_mirrored_pair_and_a_lone_row_itself(name):
+    solver = FACTORIES[name]()
+    solver.ask()
+    pairs = {}
+    for row in range(solver.popsize):
+        pairs.setdefault(solver.mirror_row(row), []).append(row)
+    mean = solver.current_param()
+    for first, rows in pairs.items():
+        assert first == rows[0] and len(rows) <= 2
+        if len(rows) == 2:  # mean + e and mean - e
+            assert np.allclose(solver.candidate(rows[0]) + solver.candidate(rows[1]), 2 * mean)
+            assert not np.allclose(solver.candidate(rows[0]), mean)
+    lone = [rows[0] for rows in pairs.values() if len(rows) == 1]
+    # pepg's factory has no average baseline: its row 0 is the mean itself, mirrored by no row
+    assert lone == ([0] if name == "pepg" else [] if name in MIRRORING else list(range(solver.popsize)))
+    with pytest.raises(IndexError):
+        solver.mirror_row(solver.popsize)
+
+
 def test_row_streams_match_numpys_own_seeding():
     """The ask seeds all its rows at once; each must start where numpy's SeedSequence([seed, row]) and
     PCG64 start it, for generation seeds of one and two 32-bit words."""

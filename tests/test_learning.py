@@ -20,6 +20,7 @@ import mpi.protocol
 import training.checks
 import training.dispatcher
 import training.evolution
+import training.jobs
 import training.settings
 import training.worker
 
@@ -265,6 +266,9 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["bullet_hopper", "--fall_penalty", "nan"], "--fall_penalty must be a finite number"),
     (["bullet_hopper", "--progress_anneal_start", "9", "--progress_anneal_end", "3"], "0 <= start <= end"),
     (["cartpole_swingup", "--progress_weight_final", "2"], "is not one of pybullet's walkers"),
+    (["bullet_hopper", "-o", "cma", "--paired_seeds"], "-o cma samples no mirrored pairs"),
+    (["bullet_hopper", "-o", "openes", "--antithetic", "0", "--paired_seeds"], "drop one of the two"),
+    (["bullet_hopper", "--paired_seeds", "--common_seeds"], "pick one"),
 ])
 def test_bad_learning_flags_are_one_line_errors(tmp_path, arguments, message):
     completed = run_train(arguments, tmp_path, expect_status=2)
@@ -305,6 +309,29 @@ def test_a_pybullet_episode_does_not_depend_on_the_episode_its_env_played_before
         assert played(job(6), env).episode_rewards == fresh, before
 
 
+def test_paired_seeds_give_both_sides_of_a_mirrored_pair_one_episode_and_each_pair_its_own():
+    """pepg at population 8 (4 mirrored pairs, rows k and k + 4) with a sigma so small that the two sides of a
+    pair are one policy: with --paired_seeds they play the same hopper episode, without it different ones."""
+
+    def rewards(flags):
+        settings = training.settings.parse_settings(HOPPER_QUICK + ["-n", "2", "-t", "4", "--sigma_init", "1e-9",
+                                                                    "--init_gain", "1"] + flags)
+        game = training.settings.game_of(settings)
+        evolution = training.evolution.new_evolution(settings, game)
+        job = mpi.protocol.Job(0, 0, settings.popsize, 1, False, -1, evolution.state_digest())
+        seeds = [training.jobs.candidate_seed(settings, evolution.optimizer, job, row) for row in range(8)]
+        result = training.worker.run_job(1, settings, game, evolution, model.make_model(game), model.make_env(game),
+                                         job, 0.0)
+        return seeds, [episode[0] for episode in result.episode_rewards]
+
+    seeds, paired = rewards(["--paired_seeds"])
+    assert seeds[:4] == seeds[4:] and len(set(seeds)) == 4
+    assert paired[:4] == pytest.approx(paired[4:], abs=1e-3) and len(set(np.round(paired, 3))) == 4
+    seeds, own = rewards([])
+    assert len(set(seeds)) == 8 and own[:4] == paired[:4]  # the first sides keep their seeds
+    assert all(abs(plus - minus) > 1e-2 for plus, minus in zip(own[:4], own[4:]))
+
+
 @pytest.mark.slow
 def test_normalised_history_does_not_depend_on_the_layout(tmp_path):
     layouts = [(["-n", "1", "-t", "8"], ()), (["-n", "2", "-t", "4"], ()), (["-n", "4", "-t", "2"], MPIRUN + ("-n", "3"))]
@@ -335,11 +362,12 @@ def test_normalised_resume_equals_the_uninterrupted_run_and_counts_steps(tmp_pat
 
 
 @pytest.mark.slow
-def test_top_directions_and_a_fixed_sigma_keep_one_history_for_every_layout_and_across_a_resume(tmp_path):
-    """--top_directions 0.5 (2 of the 4 pairs of population 8) and --sigma_alpha 0 over real MPI ranks: one run
-    straight, one stopped at generation 2 and resumed on another layout, equal; sigma stays the recipe's 0.04 (its
-    decay is 1); the same run following every pair, its sigma adapted, is another history."""
-    top = HOPPER_QUICK + ["--top_directions", "0.5", "--sigma_alpha", "0"]
+def test_top_directions_a_fixed_sigma_and_paired_seeds_keep_one_history_for_every_layout_and_across_a_resume(
+        tmp_path):
+    """--top_directions 0.5 (2 of the 4 pairs of population 8), --sigma_alpha 0 and --paired_seeds over real MPI
+    ranks: one run straight, one stopped at generation 2 and resumed on another layout, equal; sigma stays the
+    recipe's 0.04 (its decay is 1); the same run following every pair, its sigma adapted, is another history."""
+    top = HOPPER_QUICK + ["--top_directions", "0.5", "--sigma_alpha", "0", "--paired_seeds"]
     run_train(top + ["-n", "2", "-t", "4", "--generations", "4"], tmp_path / "straight")
     run_train(top + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
     run_train(top + ["-n", "4", "-t", "2", "--generations", "4", "--resume"], tmp_path / "resumed", MPIRUN + ("-n", "3"))

@@ -83,7 +83,7 @@ def test_a_message_carries_several_candidates_only_when_episodes_are_short():
     settings = training.settings.parse_settings([GAME, "-n", "64", "-t", "4"])
 
     def first_batches(workers, candidate_s):
-        dispatcher = training.dispatcher.JobDispatcher(None, range(1, workers + 1), settings)
+        dispatcher = training.dispatcher.JobDispatcher(None, range(1, workers + 1), settings, None)
         dispatcher.candidate_s[False] = candidate_s
         dispatcher.ungiven = settings.popsize
         dispatcher.first_round_share = -(-settings.popsize // workers)
@@ -95,7 +95,7 @@ def test_a_message_carries_several_candidates_only_when_episodes_are_short():
     assert first_batches(64, 1.0) == 1  # long episodes: one candidate a message, the load is balanced by demand
     assert first_batches(2, 0.03) == 1  # 2 workers: rank 0 is idle anyway
     assert first_batches(2, 1e-5) == 128  # trivial episodes: the whole share in one message
-    dispatcher = training.dispatcher.JobDispatcher(None, range(1, 65), settings)
+    dispatcher = training.dispatcher.JobDispatcher(None, range(1, 65), settings, None)
     assert dispatcher.batch_size(mpi.protocol.Job(0, 0, 256, 1, False, -1, "digest")) == 1  # nothing measured yet
 
 

@@ -255,6 +255,9 @@ def setting_rule_refusals(settings, game):
          "--learning_rate_decay needs --learning_rate_limit, the rate where the decay stops (else it would stop at "
          "once, at the optimizer's preset or at --learning_rate)"),
         (settings.resume and settings.fresh, "--resume and --fresh contradict each other: pick one"),
+        (settings.common_seeds and settings.paired_seeds,
+         "--common_seeds gives every candidate the same episode seeds and --paired_seeds each mirrored pair its own: "
+         "pick one"),
         (settings.remove_alive_bonus > 0 and not walker,
          "%s pays no alive bonus (config.py knows one for pybullet's walkers only): drop --remove_alive_bonus"
          % settings.game),
@@ -275,13 +278,21 @@ def setting_rule_refusals(settings, game):
 
 
 def first_evolution(settings, game):
-    """A new run's Evolution; UsageError for settings the optimizer itself refuses (no elite in a tiny population)."""
+    """A new run's Evolution; UsageError for settings the optimizer itself refuses (no elite in a tiny population)
+    and for --paired_seeds where it samples no mirrored pairs."""
     try:
-        return new_evolution(settings, game)
+        evolution = new_evolution(settings, game)
     except StepScaleError as error:
         raise UsageError(str(error)) from None
     except ValueError as error:
         raise UsageError("-o %s: %s: change -n, -t or the optimizer's settings" % (settings.optimizer, error)) from None
+    optimizer = evolution.optimizer
+    if settings.paired_seeds and all(optimizer.mirror_row(row) == row for row in range(optimizer.popsize)):
+        remedy = ("drop one of the two" if settings.antithetic is False else
+                  "drop the flag, or train with an optimizer that mirrors its samples (pepg, ses, openes, snes)")
+        raise UsageError("--paired_seeds: -o %s%s samples no mirrored pairs: %s" % (
+            settings.optimizer, " with --antithetic 0" if settings.antithetic is False else "", remedy))
+    return evolution
 
 
 def journal_rows(checkpoint, journal, counts):

@@ -72,9 +72,10 @@ class JobDispatcher:
     result although it may be stepping (an episode that never ends). Either ends the run.
     """
 
-    def __init__(self, channel, worker_ranks, settings, job_timeout=None, silence_timeout=None, hosts=None):
+    def __init__(self, channel, worker_ranks, settings, optimizer, job_timeout=None, silence_timeout=None, hosts=None):
         self.channel = channel
-        self.settings = settings  # the run's: a message about a job names its candidates' episode seeds
+        self.settings = settings  # the run's, and its optimizer (any replica):
+        self.optimizer = optimizer  # a message about a job names its candidates' episode seeds
         self.worker_ranks = list(worker_ranks)
         self.job_timeout = job_timeout
         self.silence_timeout = silence_timeout
@@ -238,7 +239,7 @@ class JobDispatcher:
                 raise WorkerSilentError(
                     "rank %d has returned nothing for %.0f s in %s (%s): %s (raise --job_timeout if its episodes "
                     "take that long)" % (
-                        rank, now - self.last_heard[rank], describe_job(self.settings, held[0][1]),
+                        rank, now - self.last_heard[rank], describe_job(self.settings, self.optimizer, held[0][1]),
                         "its heartbeat says it still steps" if stepping else "not even its heartbeat",
                         "its episode may never end" if stepping else "its environment may hang"))
 

@@ -24,18 +24,28 @@ def evaluation_job(settings, generation, digest):
     return protocol.Job(generation, 0, settings.eval_episodes, 1, True, -1, digest)
 
 
-def candidate_seed(settings, job, index):
+def training_seed_row(settings, optimizer, index):
+    """The row whose episode seeds candidate row `index` plays: its own, its mirrored pair's first row
+    (--paired_seeds: the two sides of a pair differ by their parameters only), or row 0 for all (--common_seeds)."""
+    if settings.common_seeds:
+        return 0
+    return optimizer.mirror_row(index) if settings.paired_seeds else index
+
+
+def candidate_seed(settings, optimizer, job, index):
     """The seed of candidate (or evaluation episode) `index` of `job`: from the run seed, the stream, the
-    generation and the index only, so the batch it travels in and the worker that plays it never matter."""
+    generation and the index (its seed row) only, so the batch it travels in and the worker that plays it never
+    matter. `optimizer`: the run's, or any replica of it (the layout of its mirrored rows never changes)."""
     if job.evaluation:
         return episode_job_seed(settings.seed_start, EVAL_STREAM, job.generation, index)
-    return episode_job_seed(settings.seed_start, TRAIN_STREAM, job.generation, 0 if settings.common_seeds else index)
+    return episode_job_seed(settings.seed_start, TRAIN_STREAM, job.generation,
+                            training_seed_row(settings, optimizer, index))
 
 
-def describe_job(settings, job):
+def describe_job(settings, optimizer, job):
     """`bullet_ant, generation 4, candidate 7, episode seed 123` (`candidates 4-7, episode seeds ...` for a
     batch): what a failure message names."""
-    seeds = [model_module().episode_seed(candidate_seed(settings, job, index), episode)
+    seeds = [model_module().episode_seed(candidate_seed(settings, optimizer, job, index), episode)
              for index in range(job.index, job.index + job.count) for episode in range(job.num_episode)]
     kind = "evaluation episode" if job.evaluation else "candidate"
     which = ("%s %d" % (kind, job.index) if job.count == 1 else

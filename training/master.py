@@ -68,7 +68,7 @@ def run_master(channel, start, hosts=None):
              len(worker_ranks), settings.num_episode, settings.log_dir), flush=True)
     record.open_sinks(settings.logger)
     try:
-        dispatcher = JobDispatcher(channel, worker_ranks, settings, settings.job_timeout or None,
+        dispatcher = JobDispatcher(channel, worker_ranks, settings, evolution.optimizer, settings.job_timeout or None,
                                    settings.silence_timeout or None, hosts)
         try:
             reason = run_generations(channel, settings, record, evolution, dispatcher, interrupted)

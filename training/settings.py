@@ -129,6 +129,9 @@ class Settings:
         "help": "separable (diagonal) CMA-ES at any size: learns faster, costs O(n); automatic above 1000 parameters"})
     common_seeds: bool = dataclasses.field(default=False, metadata={
         "help": "every candidate of a generation plays the same episode seeds (common random numbers)"})
+    paired_seeds: bool = dataclasses.field(default=False, metadata={
+        "help": "the two sides of each mirrored pair (mean + e, mean - e) play the same episode seeds, different "
+                "pairs different ones (pepg, ses, openes, snes)"})
     batch_mode: str = dataclasses.field(default="mean", metadata={
         "choices": ("mean", "min"), "help": "how a candidate's episode rewards make one fitness"})
     generations: Optional[int] = dataclasses.field(default=None, metadata={
