@@ -173,11 +173,19 @@ class ClipUp:
 UPDATE_RULES = {"adam": Adam, "sgd": SGD, "clipup": ClipUp}
 
 
-def _make_step_rule(rule, num_params):
-    """A name of UPDATE_RULES (Adam with estool's betas, SGD and ClipUp with momentum 0.9), or an
-    object with ``step(gradient, lr)``."""
+def _make_step_rule(rule, num_params, momentum=None, max_speed=None):
+    """A name of UPDATE_RULES (Adam with estool's betas, SGD and ClipUp with momentum 0.9 unless ``momentum`` is
+    given, ClipUp's max speed twice the learning rate unless ``max_speed`` is), or an object with
+    ``step(gradient, lr)``."""
+    options = {name: value for name, value in (("momentum", momentum), ("max_speed", max_speed)) if value is not None}
+    takers = {"momentum": ("sgd", "clipup"), "max_speed": ("clipup",)}
+    for name in options:
+        if rule not in takers[name]:
+            raise ValueError(f"{name} is an option of the update rule {' and '.join(takers[name])}, not of {rule!r}")
+    if "momentum" in options:
+        options["momentum"] = _require_real("momentum", momentum, 0.0, 1.0, high_open=True)
     if isinstance(rule, str) and rule in UPDATE_RULES:
-        return UPDATE_RULES[rule](num_params)
+        return UPDATE_RULES[rule](num_params, **options)
     if isinstance(rule, str) or not callable(getattr(rule, "step", None)):
         raise ValueError(f"update_rule must be one of {', '.join(UPDATE_RULES)} or a step rule instance, "
                          f"got {rule!r}")
@@ -596,7 +604,7 @@ class MeanCentredStrategy(EvolutionStrategy):
     moves along a fitness-gradient estimate, with a decaying learning rate."""
 
     def __init__(self, num_params, popsize, seed, weight_decay, forget_best, x0, learning_rate,
-                 learning_rate_decay, learning_rate_limit, rank_fitness, update_rule):
+                 learning_rate_decay, learning_rate_limit, rank_fitness, update_rule, momentum=None, max_speed=None):
         super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
         self.learning_rate = _require_real("learning_rate", learning_rate, low=0.0, low_open=True)
         self.learning_rate_decay = _require_real("learning_rate_decay", learning_rate_decay,
@@ -605,7 +613,7 @@ class MeanCentredStrategy(EvolutionStrategy):
                                                  low=0.0)
         self.rank_fitness = bool(rank_fitness)
         self.mu = _initial_mean(x0, self.num_params)
-        self._step_rule = _make_step_rule(update_rule, self.num_params)
+        self._step_rule = _make_step_rule(update_rule, self.num_params, momentum, max_speed)
 
     def current_param(self):
         """The distribution mean."""
@@ -635,9 +643,9 @@ class OpenES(MeanCentredStrategy):
     def __init__(self, num_params, sigma_init=0.10, sigma_decay=0.999, sigma_limit=0.01,
                  learning_rate=0.01, learning_rate_decay=0.9999, learning_rate_limit=0.001,
                  popsize=256, antithetic=False, weight_decay=0.01, rank_fitness=True,
-                 forget_best=True, seed=None, x0=None, update_rule="adam"):
+                 forget_best=True, seed=None, x0=None, update_rule="adam", momentum=None, max_speed=None):
         super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0, learning_rate,
-                         learning_rate_decay, learning_rate_limit, rank_fitness, update_rule)
+                         learning_rate_decay, learning_rate_limit, rank_fitness, update_rule, momentum, max_speed)
         self._init_sigma_schedule(sigma_init, sigma_decay, sigma_limit)
         self.sigma = self.sigma_init
         self.antithetic = bool(antithetic)
@@ -706,9 +714,10 @@ class PEPG(MeanCentredStrategy):
                  sigma_limit=0.01, sigma_max_change=0.2, learning_rate=0.01,
                  learning_rate_decay=0.9999, learning_rate_limit=0.01, elite_ratio=0.0,
                  popsize=256, average_baseline=True, weight_decay=0.01, rank_fitness=True,
-                 forget_best=True, seed=None, x0=None, update_rule="adam", top_directions=1.0, sigma_scale=None):
+                 forget_best=True, seed=None, x0=None, update_rule="adam", top_directions=1.0, sigma_scale=None,
+                 momentum=None, max_speed=None):
         super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0, learning_rate,
-                         learning_rate_decay, learning_rate_limit, rank_fitness, update_rule)
+                         learning_rate_decay, learning_rate_limit, rank_fitness, update_rule, momentum, max_speed)
         self._init_sigma_schedule(sigma_init, sigma_decay, sigma_limit)
         self.sigma_alpha = _require_real("sigma_alpha", sigma_alpha, low=0.0)
         self.sigma_max_change = _require_real("sigma_max_change", sigma_max_change, 0.0, 1.0,
@@ -966,7 +975,7 @@ class OptimizerSpec:
 
 
 _MEAN_FOLLOWING = frozenset({"sigma_decay", "update_rule", "learning_rate", "learning_rate_decay",
-                             "learning_rate_limit"})
+                             "learning_rate_limit", "momentum", "max_speed"})
 
 # The one list of optimizers: train.py's -o choices, its checks of which flag applies to which
 # optimizer, and the README's table all read it.
@@ -996,7 +1005,7 @@ OPTIMIZERS = {spec.name: spec for spec in (
 OPTIMIZER_NAMES = tuple(OPTIMIZERS)
 
 # The settings that are lengths in parameter space: make_optimizer's step_scale multiplies each one it has.
-STEP_LENGTH_SETTINGS = ("sigma_init", "sigma_limit", "learning_rate", "learning_rate_limit")
+STEP_LENGTH_SETTINGS = ("sigma_init", "sigma_limit", "learning_rate", "learning_rate_limit", "max_speed")
 
 
 def make_optimizer(name, num_params, popsize, sigma_init=0.10, seed=None, weight_decay=None, step_scale=1.0,

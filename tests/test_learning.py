@@ -156,6 +156,30 @@ def test_clipup_never_exceeds_its_max_speed_and_follows_the_gradient():
     assert np.linalg.norm(change) == pytest.approx(0.2)  # twice the step size
 
 
+def test_momentum_and_max_speed_reach_clipup_and_a_longer_memory_follows_a_weak_signal_through_noise():
+    settings = training.settings.parse_settings([HOPPER, "--momentum", "0.98", "--max_speed", "0.015"])
+    rule = training.evolution.new_evolution(settings, training.settings.game_of(settings)).optimizer._step_rule
+    assert (type(rule), rule.momentum, rule.max_speed) == (es.ClipUp, 0.98, 0.015)
+    scaled = es.make_optimizer("pepg", 4, 8, update_rule="clipup", momentum=0.5, max_speed=0.3, step_scale=2.0)
+    assert (scaled._step_rule.momentum, scaled._step_rule.max_speed) == (0.5, pytest.approx(0.6))  # a length
+    assert es.make_optimizer("openes", 4, 8, update_rule="sgd", momentum=0.5)._step_rule.momentum == 0.5
+    with pytest.raises(ValueError, match="momentum is an option of the update rule sgd and clipup"):
+        es.make_optimizer("pepg", 4, 8, update_rule="adam", momentum=0.5)
+
+    def mean_cosine(momentum, learning_rate):
+        """How well the steps follow a signal a third as long as the noise of each gradient (300 steps)."""
+        rule, rng, signal, cosines = es.ClipUp(8, momentum=momentum, max_speed=0.2), np.random.default_rng(0), \
+            np.eye(8)[0], []
+        for _ in range(300):
+            change = rule.step(signal + 3.0 * rng.standard_normal(8), learning_rate)
+            cosines.append(change @ signal / np.linalg.norm(change))
+        return np.mean(cosines[100:])
+
+    # ClipUp's default (step 0.1, cap 0.2) is at its cap with noise alone and keeps about 3 steps' directions;
+    # a smaller step under the same cap, with momentum 0.98, averages many more (cosines 0.61 against 0.32).
+    assert mean_cosine(0.98, 0.04) > 1.5 * mean_cosine(0.9, 0.1)
+
+
 @pytest.mark.parametrize("optimizer", ["pepg", "openes"])
 def test_clipup_optimizers_climb_a_quadratic_and_restore_exactly(optimizer):
     solver = es.make_optimizer(optimizer, 20, 16, sigma_init=0.1, seed=4, update_rule="clipup",
@@ -269,6 +293,9 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["bullet_hopper", "-o", "cma", "--paired_seeds"], "-o cma samples no mirrored pairs"),
     (["bullet_hopper", "-o", "openes", "--antithetic", "0", "--paired_seeds"], "drop one of the two"),
     (["bullet_hopper", "--paired_seeds", "--common_seeds"], "pick one"),
+    (["bullet_hopper", "--update_rule", "adam", "--momentum", "0.95"], "--momentum is the momentum of"),
+    (["bullet_hopper", "--update_rule", "sgd", "--max_speed", "0.1"], "give --update_rule clipup"),
+    (["bullet_hopper", "--momentum", "1"], "--momentum must be from 0 to 0.999"),
 ])
 def test_bad_learning_flags_are_one_line_errors(tmp_path, arguments, message):
     completed = run_train(arguments, tmp_path, expect_status=2)
@@ -362,12 +389,13 @@ def test_normalised_resume_equals_the_uninterrupted_run_and_counts_steps(tmp_pat
 
 
 @pytest.mark.slow
-def test_top_directions_a_fixed_sigma_and_paired_seeds_keep_one_history_for_every_layout_and_across_a_resume(
-        tmp_path):
-    """--top_directions 0.5 (2 of the 4 pairs of population 8), --sigma_alpha 0 and --paired_seeds over real MPI
-    ranks: one run straight, one stopped at generation 2 and resumed on another layout, equal; sigma stays the
-    recipe's 0.04 (its decay is 1); the same run following every pair, its sigma adapted, is another history."""
-    top = HOPPER_QUICK + ["--top_directions", "0.5", "--sigma_alpha", "0", "--paired_seeds"]
+def test_pepgs_options_keep_one_history_for_every_layout_and_across_a_resume(tmp_path):
+    """--top_directions 0.5 (2 of the 4 pairs of population 8), --sigma_alpha 0, --paired_seeds and ClipUp's
+    --momentum and --max_speed over real MPI ranks: one run straight, one stopped at generation 2 and resumed on
+    another layout, equal; sigma stays the recipe's 0.04 (its decay is 1); the same run following every pair, its
+    sigma adapted, is another history."""
+    top = HOPPER_QUICK + ["--top_directions", "0.5", "--sigma_alpha", "0", "--paired_seeds", "--momentum", "0.95",
+                          "--max_speed", "0.02"]
     run_train(top + ["-n", "2", "-t", "4", "--generations", "4"], tmp_path / "straight")
     run_train(top + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
     run_train(top + ["-n", "4", "-t", "2", "--generations", "4", "--resume"], tmp_path / "resumed", MPIRUN + ("-n", "3"))

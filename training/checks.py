@@ -28,6 +28,7 @@ SIGMA_INIT_RANGE = (1e-8, 1e4)
 INIT_GAIN_MAX = 100.0  # weights of 100 / sqrt(inputs) already saturate every tanh unit
 HIDDEN_SIGMA_MIN = 1e-6  # of --sigma_init: the hidden layers then hardly move; far smaller underflows to a zero sigma
 LEARNING_RATE_RANGE = (1e-9, 1e3)
+MOMENTUM_MAX = 0.999  # a velocity that keeps more than this forgets too slowly to follow anything
 WEIGHT_DECAY_MAX = 1e3
 SHAPING_LIMIT = 1e6  # --fall_penalty
 PROGRESS_WEIGHT_MAX = 1e3
@@ -195,6 +196,8 @@ ALLOWED = {
     **{name: Allowed(0, INIT_GAIN_MAX, "from 0 to %g" % INIT_GAIN_MAX) for name in ("init_gain", "readout_gain")},
     "hidden_sigma": Allowed(HIDDEN_SIGMA_MIN, 1, "from %g to 1" % HIDDEN_SIGMA_MIN),
     "top_directions": Allowed(0, 1, "a share in (0, 1]", low_open=True),
+    "momentum": Allowed(0, MOMENTUM_MAX, "from 0 to %g" % MOMENTUM_MAX),
+    "max_speed": Allowed(*LEARNING_RATE_RANGE, "from %g to %g" % LEARNING_RATE_RANGE),
     "sigma_alpha": Allowed(0, 1, "from 0 to 1"),
     **{name: Allowed(0, 1, "in (0, 1]", low_open=True) for name in ("sigma_decay", "learning_rate_decay")},
     "weight_decay": Allowed(0, WEIGHT_DECAY_MAX, "from 0 to %g" % WEIGHT_DECAY_MAX),
@@ -255,6 +258,12 @@ def setting_rule_refusals(settings, game):
          "--learning_rate_decay needs --learning_rate_limit, the rate where the decay stops (else it would stop at "
          "once, at the optimizer's preset or at --learning_rate)"),
         (settings.resume and settings.fresh, "--resume and --fresh contradict each other: pick one"),
+        (settings.momentum is not None and settings.update_rule not in ("sgd", "clipup"),
+         "--momentum is the momentum of --update_rule sgd and clipup, and this run's rule is %s: give one of them"
+         % (settings.update_rule or "the optimizer's adam")),
+        (settings.max_speed is not None and settings.update_rule != "clipup",
+         "--max_speed caps the steps of --update_rule clipup, and this run's rule is %s: give --update_rule clipup"
+         % (settings.update_rule or "the optimizer's adam")),
         (settings.common_seeds and settings.paired_seeds,
          "--common_seeds gives every candidate the same episode seeds and --paired_seeds each mirrored pair its own: "
          "pick one"),

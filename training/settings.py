@@ -21,7 +21,7 @@ OPTIMIZER_OPTION_SETTINGS = {"sigma_decay": "sigma_decay", "antithetic": "antith
                              "update_rule": "update_rule", "learning_rate": "learning_rate",
                              "learning_rate_decay": "learning_rate_decay", "learning_rate_limit": "learning_rate_limit",
                              "top_directions": "top_directions", "sigma_alpha": "sigma_alpha",
-                             "hidden_sigma": "sigma_scale"}
+                             "hidden_sigma": "sigma_scale", "momentum": "momentum", "max_speed": "max_speed"}
 
 
 class UsageError(Exception):
@@ -119,6 +119,12 @@ class Settings:
                 "--learning_rate_limit; optimizer default (1: constant) if unset"})
     learning_rate_limit: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "the rate below which --learning_rate_decay stops (needed with it)"})
+    momentum: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "the momentum of --update_rule sgd and clipup (0.9 if unset): how much of the last velocity each "
+                "step keeps"})
+    max_speed: Optional[float] = dataclasses.field(default=None, metadata={
+        "help": "clipup's cap on the length of a step (twice --learning_rate if unset); above it, a larger "
+                "--momentum averages more generations' gradients"})
     top_directions: float = dataclasses.field(default=1.0, metadata={
         "help": "pepg's mean follows only this share of its mirrored pairs, those whose better side scored highest "
                 "(ARS's top directions); 1: all of them"})
