@@ -171,6 +171,8 @@ class ClipUp:
 
 
 UPDATE_RULES = {"adam": Adam, "sgd": SGD, "clipup": ClipUp}
+# The options a step rule named in UPDATE_RULES takes (PEPG's and OpenES's momentum and max_speed), and which take them.
+STEP_RULE_OPTIONS = types.MappingProxyType({"momentum": ("sgd", "clipup"), "max_speed": ("clipup",)})
 
 
 def _make_step_rule(rule, num_params, momentum=None, max_speed=None):
@@ -178,10 +180,10 @@ def _make_step_rule(rule, num_params, momentum=None, max_speed=None):
     given, ClipUp's max speed twice the learning rate unless ``max_speed`` is), or an object with
     ``step(gradient, lr)``."""
     options = {name: value for name, value in (("momentum", momentum), ("max_speed", max_speed)) if value is not None}
-    takers = {"momentum": ("sgd", "clipup"), "max_speed": ("clipup",)}
     for name in options:
-        if rule not in takers[name]:
-            raise ValueError(f"{name} is an option of the update rule {' and '.join(takers[name])}, not of {rule!r}")
+        if rule not in STEP_RULE_OPTIONS[name]:
+            raise ValueError(f"{name} is an option of the update rule {' and '.join(STEP_RULE_OPTIONS[name])}, "
+                             f"not of {rule!r}")
     if "momentum" in options:
         options["momentum"] = _require_real("momentum", momentum, 0.0, 1.0, high_open=True)
     if isinstance(rule, str) and rule in UPDATE_RULES:

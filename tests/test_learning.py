@@ -293,8 +293,8 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["bullet_hopper", "-o", "cma", "--paired_seeds"], "-o cma samples no mirrored pairs"),
     (["bullet_hopper", "-o", "openes", "--antithetic", "0", "--paired_seeds"], "drop one of the two"),
     (["bullet_hopper", "--paired_seeds", "--common_seeds"], "pick one"),
-    (["bullet_hopper", "--update_rule", "adam", "--momentum", "0.95"], "--momentum is the momentum of"),
-    (["bullet_hopper", "--update_rule", "sgd", "--max_speed", "0.1"], "give --update_rule clipup"),
+    (["bullet_hopper", "--update_rule", "adam", "--momentum", "0.95"], "--momentum is an option of --update_rule sgd"),
+    (["bullet_hopper", "--update_rule", "sgd", "--max_speed", "0.1"], "give --update_rule clipup or drop --max_speed"),
     (["bullet_hopper", "--momentum", "1"], "--momentum must be from 0 to 0.999"),
 ])
 def test_bad_learning_flags_are_one_line_errors(tmp_path, arguments, message):

@@ -258,12 +258,10 @@ def setting_rule_refusals(settings, game):
          "--learning_rate_decay needs --learning_rate_limit, the rate where the decay stops (else it would stop at "
          "once, at the optimizer's preset or at --learning_rate)"),
         (settings.resume and settings.fresh, "--resume and --fresh contradict each other: pick one"),
-        (settings.momentum is not None and settings.update_rule not in ("sgd", "clipup"),
-         "--momentum is the momentum of --update_rule sgd and clipup, and this run's rule is %s: give one of them"
-         % (settings.update_rule or "the optimizer's adam")),
-        (settings.max_speed is not None and settings.update_rule != "clipup",
-         "--max_speed caps the steps of --update_rule clipup, and this run's rule is %s: give --update_rule clipup"
-         % (settings.update_rule or "the optimizer's adam")),
+        *((getattr(settings, name) is not None and settings.update_rule not in rules,
+           "--%s is an option of --update_rule %s, and this run's rule is %s: give --update_rule %s or drop --%s"
+           % (name, " and ".join(rules), settings.update_rule or "the optimizer's adam", rules[-1], name))
+          for name, rules in es.STEP_RULE_OPTIONS.items()),
         (settings.common_seeds and settings.paired_seeds,
          "--common_seeds gives every candidate the same episode seeds and --paired_seeds each mirrored pair its own: "
          "pick one"),
