@@ -977,7 +977,7 @@ class OptimizerSpec:
 
 
 _MEAN_FOLLOWING = frozenset({"sigma_decay", "update_rule", "learning_rate", "learning_rate_decay",
-                             "learning_rate_limit", "momentum", "max_speed"})
+                             "learning_rate_limit", "momentum", "max_speed", "rank_fitness"})
 
 # The one list of optimizers: train.py's -o choices, its checks of which flag applies to which
 # optimizer, and the README's table all read it.

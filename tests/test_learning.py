@@ -180,6 +180,24 @@ def test_momentum_and_max_speed_reach_clipup_and_a_longer_memory_follows_a_weak_
     assert mean_cosine(0.98, 0.04) > 1.5 * mean_cosine(0.9, 0.1)
 
 
+def test_rank_fitness_0_makes_pepg_follow_each_pairs_raw_difference():
+    def first_step(flags, fitness):
+        settings = training.settings.parse_settings([HOPPER, "-n", "2", "-t", "2"] + flags)
+        optimizer = training.evolution.new_evolution(settings, training.settings.game_of(settings)).optimizer
+        start = optimizer.current_param()
+        noise = optimizer.ask()[:2] - start  # rows k and k + 2 are start + noise[k] and start - noise[k]
+        optimizer.tell(np.array(fitness))
+        return optimizer.current_param() - start, noise
+
+    assert training.settings.parse_settings([HOPPER]).rank_fitness is None  # es.py's preset: ranks
+    # Pair 0 gains 10 over its mirror and pair 1 gains 1. Their centred ranks differ by 5/6 and 3/6 (ties share a
+    # rank), so ranks weigh the pairs 5 to 3; the fitness itself weighs them 10 to 1.
+    for flags, weights in (([], (5, 3)), (["--rank_fitness", "0"], (10, 1))):
+        step, noise = first_step(flags, [10.0, 1.0, 0.0, 0.0])
+        direction = weights[0] * noise[0] + weights[1] * noise[1]
+        assert step / np.linalg.norm(step) == pytest.approx(direction / np.linalg.norm(direction))
+
+
 @pytest.mark.parametrize("optimizer", ["pepg", "openes"])
 def test_clipup_optimizers_climb_a_quadratic_and_restore_exactly(optimizer):
     solver = es.make_optimizer(optimizer, 20, 16, sigma_init=0.1, seed=4, update_rule="clipup",
@@ -296,6 +314,7 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["bullet_hopper", "--update_rule", "adam", "--momentum", "0.95"], "--momentum is an option of --update_rule sgd"),
     (["bullet_hopper", "--update_rule", "sgd", "--max_speed", "0.1"], "give --update_rule clipup or drop --max_speed"),
     (["bullet_hopper", "--momentum", "1"], "--momentum must be from 0 to 0.999"),
+    (["bullet_hopper", "-o", "cma", "--rank_fitness", "0"], "--rank_fitness does not apply to -o cma"),
 ])
 def test_bad_learning_flags_are_one_line_errors(tmp_path, arguments, message):
     completed = run_train(arguments, tmp_path, expect_status=2)

@@ -21,7 +21,8 @@ OPTIMIZER_OPTION_SETTINGS = {"sigma_decay": "sigma_decay", "antithetic": "antith
                              "update_rule": "update_rule", "learning_rate": "learning_rate",
                              "learning_rate_decay": "learning_rate_decay", "learning_rate_limit": "learning_rate_limit",
                              "top_directions": "top_directions", "sigma_alpha": "sigma_alpha",
-                             "hidden_sigma": "sigma_scale", "momentum": "momentum", "max_speed": "max_speed"}
+                             "hidden_sigma": "sigma_scale", "momentum": "momentum", "max_speed": "max_speed",
+                             "rank_fitness": "rank_fitness"}
 
 
 class UsageError(Exception):
@@ -119,6 +120,10 @@ class Settings:
                 "--learning_rate_limit; optimizer default (1: constant) if unset"})
     learning_rate_limit: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "the rate below which --learning_rate_decay stops (needed with it)"})
+    rank_fitness: Optional[bool] = dataclasses.field(default=None, metadata={
+        "kind": "switch", "help": "pepg and openes follow the centred ranks of the population's fitness (estool's "
+                                  "way, on unless 0); 0: the fitness itself, so pepg's mean follows each mirrored "
+                                  "pair's difference as it is (ARS's way)"})
     momentum: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "the momentum of --update_rule sgd and clipup (0.9 if unset): how much of the last velocity each "
                 "step keeps"})
