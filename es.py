@@ -80,6 +80,15 @@ def centered_ranks(fitness):
     return ranks / (fitness.size - 1) - 0.5
 
 
+def difference_weights(plus, minus):
+    """One weight per mirrored pair: the sign of its difference, times the rank of the difference's size among the
+    pairs mapped onto [0, 1] (the smallest 0, the largest 1; equal sizes share their rank). Unlike ranks over the
+    whole population it does not mix in how good both sides are, and one outlier pair counts no more than 1."""
+    differences = np.asarray(plus, dtype=np.float64) - np.asarray(minus, dtype=np.float64)
+    sizes = centered_ranks(np.abs(differences)) + 0.5 if differences.size > 1 else np.ones(differences.size)
+    return np.sign(differences) * sizes
+
+
 def weight_decay_penalty(weight_decay, solutions):
     """Per-row L2 penalty ``weight_decay * mean(x**2)``; subtract it from fitness."""
     solutions = np.asarray(solutions, dtype=np.float64)
@@ -705,19 +714,24 @@ class PEPG(MeanCentredStrategy):
     sigma_scale (one positive multiplier per parameter): each parameter's sigma starts at
     sigma_init times its multiplier (SNES takes it too).
 
+    difference_ranks=True: the mean's step weighs each mirrored pair by difference_weights of its two sides'
+    fitness (weight-decayed, not ranked) in place of the difference of their population ranks; sigma's update
+    keeps the population's ranks.
+
     average_baseline=True: popsize even, baseline = mean fitness.  False: popsize odd, row 0 is
     the mean itself and its fitness is the baseline.  Rows then are [mean,] mean + eps_k for
     k < popsize // 2, then mean - eps_k.  Defaults are estool's class defaults.
     """
 
     top_directions = 1.0  # what a PEPG pickled before the option existed (checkpoints) follows: every pair
+    difference_ranks = False  # and the population's ranks
 
     def __init__(self, num_params, sigma_init=0.10, sigma_alpha=0.20, sigma_decay=0.999,
                  sigma_limit=0.01, sigma_max_change=0.2, learning_rate=0.01,
                  learning_rate_decay=0.9999, learning_rate_limit=0.01, elite_ratio=0.0,
                  popsize=256, average_baseline=True, weight_decay=0.01, rank_fitness=True,
                  forget_best=True, seed=None, x0=None, update_rule="adam", top_directions=1.0, sigma_scale=None,
-                 momentum=None, max_speed=None):
+                 momentum=None, max_speed=None, difference_ranks=False):
         super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0, learning_rate,
                          learning_rate_decay, learning_rate_limit, rank_fitness, update_rule, momentum, max_speed)
         self._init_sigma_schedule(sigma_init, sigma_decay, sigma_limit)
@@ -737,6 +751,7 @@ class PEPG(MeanCentredStrategy):
         if self.elite_ratio > 0 and self.elite_popsize < 1:
             raise ValueError(f"elite_ratio {self.elite_ratio} keeps no row of {self.popsize}")
         self.top_directions = _require_real("top_directions", top_directions, 0.0, 1.0, low_open=True)
+        self.difference_ranks = bool(difference_ranks)
         self.sigma = _initial_sigma(self.sigma_init, sigma_scale, self.num_params)
 
     def _row_offset(self):
@@ -783,8 +798,13 @@ class PEPG(MeanCentredStrategy):
             self.mu = self.mu + np.concatenate([epsilon, -epsilon])[elite_rows].mean(axis=0)
         elif scale > 0:
             pairs = self._pairs_followed(plus, minus)
-            differences = plus[pairs] - minus[pairs]
-            self._step_mean(differences @ epsilon[pairs] / (2 * len(differences) * scale))
+            if self.difference_ranks:
+                penalised = self._penalised(fitness)[self._row_offset():]
+                weights = difference_weights(penalised[:self.batch_size][pairs], penalised[self.batch_size:][pairs])
+                self._step_mean(weights @ epsilon[pairs] / (2 * len(weights)))
+            else:
+                differences = plus[pairs] - minus[pairs]
+                self._step_mean(differences @ epsilon[pairs] / (2 * len(differences) * scale))
 
         if self.sigma_alpha > 0 and scale > 0:
             sigma = self.sigma
@@ -987,7 +1007,7 @@ OPTIMIZERS = {spec.name: spec for spec in (
     OptimizerSpec("pepg", PEPG, {"sigma_decay": 0.999, "sigma_alpha": 0.20, "sigma_limit": 0.02,
                                  "learning_rate": 0.01, "learning_rate_decay": 1.0,
                                  "learning_rate_limit": 0.01, "weight_decay": 0.005},
-                  _MEAN_FOLLOWING | {"top_directions", "sigma_alpha", "sigma_scale"},
+                  _MEAN_FOLLOWING | {"top_directions", "sigma_alpha", "sigma_scale", "difference_ranks"},
                   "PEPG: a per-parameter sigma, mirrored samples, the mean follows a gradient"),
     OptimizerSpec("ses", PEPG, {"sigma_decay": 0.999, "sigma_alpha": 0.20, "sigma_limit": 0.02,
                                 "elite_ratio": 0.1, "weight_decay": 0.005},

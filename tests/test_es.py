@@ -308,6 +308,12 @@ def test_candidate_for_pepg_average_baseline_and_plain_openes():
         assert np.array_equal(rebuilt, solutions)
 
 
+def test_difference_weights_keep_each_pairs_sign_and_rank_its_size():
+    assert list(es.difference_weights([3.0, 1.0, 0.0, 7.0], [1.0, 5.0, 0.0, 5.0])) == [0.5, -1.0, 0.0, 0.5]
+    assert list(es.difference_weights([1e9, 1.0], [0.0, 0.0])) == [1.0, 0.0]  # an outlier counts no more than 1
+    assert list(es.difference_weights([1.0], [2.0])) == [-1.0]
+
+
 MIRRORING = {"pepg", "pepg_top", "ses", "openes", "snes"}
 
 

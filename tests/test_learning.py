@@ -180,7 +180,7 @@ def test_momentum_and_max_speed_reach_clipup_and_a_longer_memory_follows_a_weak_
     assert mean_cosine(0.98, 0.04) > 1.5 * mean_cosine(0.9, 0.1)
 
 
-def test_rank_fitness_0_makes_pepg_follow_each_pairs_raw_difference():
+def test_rank_fitness_0_and_difference_ranks_weigh_pepgs_pairs_by_their_own_differences():
     def first_step(flags, fitness):
         settings = training.settings.parse_settings([HOPPER, "-n", "2", "-t", "2"] + flags)
         optimizer = training.evolution.new_evolution(settings, training.settings.game_of(settings)).optimizer
@@ -191,8 +191,8 @@ def test_rank_fitness_0_makes_pepg_follow_each_pairs_raw_difference():
 
     assert training.settings.parse_settings([HOPPER]).rank_fitness is None  # es.py's preset: ranks
     # Pair 0 gains 10 over its mirror and pair 1 gains 1. Their centred ranks differ by 5/6 and 3/6 (ties share a
-    # rank), so ranks weigh the pairs 5 to 3; the fitness itself weighs them 10 to 1.
-    for flags, weights in (([], (5, 3)), (["--rank_fitness", "0"], (10, 1))):
+    # rank), so ranks weigh the pairs 5 to 3; the fitness itself weighs them 10 to 1; difference ranks 1 to 0.
+    for flags, weights in (([], (5, 3)), (["--rank_fitness", "0"], (10, 1)), (["--difference_ranks"], (1, 0))):
         step, noise = first_step(flags, [10.0, 1.0, 0.0, 0.0])
         direction = weights[0] * noise[0] + weights[1] * noise[1]
         assert step / np.linalg.norm(step) == pytest.approx(direction / np.linalg.norm(direction))
@@ -315,6 +315,7 @@ def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay()
     (["bullet_hopper", "--update_rule", "sgd", "--max_speed", "0.1"], "give --update_rule clipup or drop --max_speed"),
     (["bullet_hopper", "--momentum", "1"], "--momentum must be from 0 to 0.999"),
     (["bullet_hopper", "-o", "cma", "--rank_fitness", "0"], "--rank_fitness does not apply to -o cma"),
+    (["bullet_hopper", "-o", "openes", "--difference_ranks"], "--difference_ranks does not apply to -o openes"),
 ])
 def test_bad_learning_flags_are_one_line_errors(tmp_path, arguments, message):
     completed = run_train(arguments, tmp_path, expect_status=2)
@@ -409,12 +410,12 @@ def test_normalised_resume_equals_the_uninterrupted_run_and_counts_steps(tmp_pat
 
 @pytest.mark.slow
 def test_pepgs_options_keep_one_history_for_every_layout_and_across_a_resume(tmp_path):
-    """--top_directions 0.5 (2 of the 4 pairs of population 8), --sigma_alpha 0, --paired_seeds and ClipUp's
-    --momentum and --max_speed over real MPI ranks: one run straight, one stopped at generation 2 and resumed on
+    """--top_directions 0.5 (2 of the 4 pairs of population 8), --sigma_alpha 0, --paired_seeds, --difference_ranks
+    and ClipUp's --momentum and --max_speed over real MPI ranks: one run straight, one stopped at generation 2 and resumed on
     another layout, equal; sigma stays the recipe's 0.04 (its decay is 1); the same run following every pair, its
     sigma adapted, is another history."""
     top = HOPPER_QUICK + ["--top_directions", "0.5", "--sigma_alpha", "0", "--paired_seeds", "--momentum", "0.95",
-                          "--max_speed", "0.02"]
+                          "--max_speed", "0.02", "--difference_ranks"]
     run_train(top + ["-n", "2", "-t", "4", "--generations", "4"], tmp_path / "straight")
     run_train(top + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
     run_train(top + ["-n", "4", "-t", "2", "--generations", "4", "--resume"], tmp_path / "resumed", MPIRUN + ("-n", "3"))

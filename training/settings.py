@@ -22,7 +22,7 @@ OPTIMIZER_OPTION_SETTINGS = {"sigma_decay": "sigma_decay", "antithetic": "antith
                              "learning_rate_decay": "learning_rate_decay", "learning_rate_limit": "learning_rate_limit",
                              "top_directions": "top_directions", "sigma_alpha": "sigma_alpha",
                              "hidden_sigma": "sigma_scale", "momentum": "momentum", "max_speed": "max_speed",
-                             "rank_fitness": "rank_fitness"}
+                             "rank_fitness": "rank_fitness", "difference_ranks": "difference_ranks"}
 
 
 class UsageError(Exception):
@@ -124,6 +124,10 @@ class Settings:
         "kind": "switch", "help": "pepg and openes follow the centred ranks of the population's fitness (estool's "
                                   "way, on unless 0); 0: the fitness itself, so pepg's mean follows each mirrored "
                                   "pair's difference as it is (ARS's way)"})
+    difference_ranks: bool = dataclasses.field(default=False, metadata={
+        "help": "pepg's mean weighs each mirrored pair by the sign of its two sides' difference times the rank of "
+                "its size among the pairs, not by their ranks in the population (with --paired_seeds the episodes' "
+                "own spread then counts nowhere in the step)"})
     momentum: Optional[float] = dataclasses.field(default=None, metadata={
         "help": "the momentum of --update_rule sgd and clipup (0.9 if unset): how much of the last velocity each "
                 "step keeps"})
