@@ -132,8 +132,8 @@ class Settings:
         "help": "the momentum of --update_rule sgd and clipup (0.9 if unset): how much of the last velocity each "
                 "step keeps"})
     max_speed: Optional[float] = dataclasses.field(default=None, metadata={
-        "help": "clipup's cap on the length of a step (twice --learning_rate if unset); above it, a larger "
-                "--momentum averages more generations' gradients"})
+        "help": "clipup's cap on the length of a step (twice --learning_rate if unset); with a --learning_rate well "
+                "under it, a larger --momentum averages more generations' gradients"})
     top_directions: float = dataclasses.field(default=1.0, metadata={
         "help": "pepg's mean follows only this share of its mirrored pairs, those whose better side scored highest "
                 "(ARS's top directions); 1: all of them"})

@@ -166,7 +166,8 @@ def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbea
         try:
             policy.set_model_params(evolution.params_for(job, index))
             episode_rewards, episode_steps = model.simulate(
-                policy, env, num_episode=job.num_episode, seed=candidate_seed(settings, evolution.optimizer, job, index),
+                policy, env, num_episode=job.num_episode,
+                seed=candidate_seed(settings, evolution.optimizer, job, index),
                 train_mode=training, max_len=max_len, observation_stats=observation_stats, step_callback=heartbeat,
                 **shaping)
         except StopArrived:
@@ -176,8 +177,8 @@ def run_job(rank, settings, game, evolution, policy, env, job, setup_s, heartbea
             episode_rewards, episode_steps, observation_stats = [math.nan] * job.num_episode, [0], None
         except Exception as error:
             raise RolloutError("rank %d failed in %s: %s: %s" % (
-                rank, describe_job(settings, evolution.optimizer, dataclasses.replace(job, index=index, count=1)), type(error).__name__,
-                error)) from error
+                rank, describe_job(settings, evolution.optimizer, dataclasses.replace(job, index=index, count=1)),
+                type(error).__name__, error)) from error
         rewards.append(tuple(float(reward) for reward in episode_rewards))
         steps.append(int(sum(episode_steps)))
         stats.append(observation_stats)
