@@ -295,10 +295,11 @@ def first_evolution(settings, game):
         raise UsageError("-o %s: %s: change -n, -t or the optimizer's settings" % (settings.optimizer, error)) from None
     optimizer = evolution.optimizer
     if settings.paired_seeds and all(optimizer.mirror_row(row) == row for row in range(optimizer.popsize)):
-        remedy = ("drop one of the two" if settings.antithetic is False else
-                  "drop the flag, or train with an optimizer that mirrors its samples (pepg, ses, openes, snes)")
-        raise UsageError("--paired_seeds: -o %s%s samples no mirrored pairs: %s" % (
-            settings.optimizer, " with --antithetic 0" if settings.antithetic is False else "", remedy))
+        sampler, remedy = (("-o %s with --antithetic 0" % settings.optimizer, "drop one of the two")
+                           if settings.antithetic is False else
+                           ("-o %s" % settings.optimizer, "drop the flag, or train with an optimizer that mirrors "
+                                                           "its samples (pepg, ses, openes, snes)"))
+        raise UsageError("--paired_seeds: %s samples no mirrored pairs: %s" % (sampler, remedy))
     return evolution
 
 
