@@ -238,13 +238,19 @@ def _estool_games() -> tuple[Game, ...]:
     )
 
 
-# How a recipe starts and searches a network given with --hidden (or --hidden game): a random start (--init_gain 0.5)
-# whose step is matched to the length of the features its output layer reads (--match_linear_step), its hidden layers
-# searched at a tenth of the output layer's sigma (--hidden_sigma 0.1, pepg's option). None of the three changes a
-# linear policy's run. Measured on the hopper: estool's 75-15 network 2278.7 and 2252.6 at 5 M steps, a layer of 64
-# 2079.5 at 1.5 M on seed 0 (seed 1 stalled); the ant's estool network walks (1518.5 at 5 M, seed 0; docs/results.md).
+# How a recipe starts a network given with --hidden (or --hidden game): a random start (--init_gain 0.5) whose step is
+# matched to the length of the features its output layer reads (--match_linear_step). Neither changes a linear
+# policy's run.
 _NETWORK_START = types.MappingProxyType({"init_gain": 0.5, "match_linear_step": True})
-_NETWORK_SEARCH = types.MappingProxyType({"hidden_sigma": 0.1})
+# How a recipe's pepg searches a policy with hidden layers (a recipe's "network_settings", which a linear policy does
+# not take): its hidden layers at a tenth of the output layer's sigma (--hidden_sigma 0.1); the two sides of a
+# mirrored pair play the same episodes (--paired_seeds) and the mean follows each pair's own difference
+# (--rank_fitness 0), since on a network's first plateau the parameters change the fitness by less than the episode
+# does. Measured on the hopper (docs/results.md): a layer of 64 2009.3 and 1977.6 at 1.5 M steps (without the last
+# two: 2079.5, and 309.9 on seed 1, which stalled), estool's 75-15 network 2255.8 and 2174.2 at 5 M (without them:
+# 2278.7 and 2252.6, at 2,000 about 1 M steps later). The linear policy is worse with them (1869.3 and 2122.3,
+# against 2169.6 and 2176.2), so it does not take them.
+_NETWORK_SEARCH = types.MappingProxyType({"hidden_sigma": 0.1, "paired_seeds": True, "rank_fitness": False})
 
 # The ant: standing still (the alive bonus) is its local optimum, so the bonus becomes a penalty for a fall,
 # training episodes stop at 300 steps and the progress term counts 3 times, back to 1 over generations 25-62;
@@ -255,18 +261,21 @@ _ANT_RECIPE = types.MappingProxyType({
     "progress_anneal_end": 62, **_NETWORK_START,
     "optimizer_settings": types.MappingProxyType({
         "update_rule": "clipup", "learning_rate": 0.03, "sigma_init": 0.04, "sigma_decay": 1.0,
-        "weight_decay": 0.0, **_NETWORK_SEARCH}),
+        "weight_decay": 0.0}),
+    "network_settings": _NETWORK_SEARCH,
 })
 
 # Training defaults that measured best for a game (bench/learning.py; the README's results table).
 # train.py takes each value unless the command line gives that flag; the optimizer_settings apply
-# only when the run's optimizer is the recipe's.
+# only when the run's optimizer is the recipe's, and the network_settings only then and for a policy
+# with hidden layers.
 TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
     "bullet_hopper": types.MappingProxyType({
         "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, **_NETWORK_START,
         "optimizer_settings": types.MappingProxyType({
             "update_rule": "clipup", "learning_rate": 0.0075, "sigma_init": 0.04, "sigma_decay": 1.0,
-            "weight_decay": 0.0, **_NETWORK_SEARCH}),
+            "weight_decay": 0.0}),
+        "network_settings": _NETWORK_SEARCH,
     }),
     "AntBulletEnv-v0": _ANT_RECIPE,
     # The named ant trains the same linear policy without estool's t/1000 input: its training episodes stop at 300

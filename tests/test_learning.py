@@ -227,8 +227,12 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     assert settings.update_rule == "clipup" and settings.run_name == "bullet_hopper-h0.pepg.1.32"
     given = training.settings.parse_settings([HOPPER, "--obs_norm", "0", "--hidden", "64,32", "--learning_rate", "0.02"])
     assert (given.obs_norm, given.hidden, given.learning_rate, given.update_rule) == (False, "64,32", 0.02, "clipup")
-    # A network from --hidden: random, its hidden search narrow, its step matched to its features' length.
+    # A network from --hidden: random, its hidden search narrow, its step matched to its features' length; the
+    # recipe's network settings are for hidden layers, which a linear policy does not have.
     assert (given.init_gain, given.hidden_sigma, given.match_linear_step) == (0.5, 0.1, True)
+    network_settings = recipe["network_settings"]
+    assert all(getattr(given, name) == value for name, value in network_settings.items())
+    assert all(getattr(settings, name) == training.settings.SETTING_DEFAULTS[name] for name in network_settings)
     estool_network = hopper_network = training.settings.parse_settings([HOPPER, "--hidden", "game"])
     assert estool_network.hidden is None and training.settings.game_of(estool_network) is config.get_game(HOPPER)
     assert estool_network.run_name == "bullet_hopper.pepg.1.32"
@@ -253,9 +257,28 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     assert ant.run_name == "bullet_ant-h0-notime.pepg.1.128" and training.settings.game_of(ant).time_factor == 0
     assert (ant.sigma_init, ant_by_id.sigma_init) == (0.03, 0.04)
     # A network on the ant starts and searches as on the hopper.
-    assert (ant.init_gain, ant.match_linear_step, ant.hidden_sigma) == (0.5, True, 0.1) == (
+    ant_network = training.settings.parse_settings(["bullet_ant", "--hidden", "game"])
+    assert (ant_network.init_gain, ant_network.match_linear_step, ant_network.hidden_sigma) == (0.5, True, 0.1) == (
         hopper_network.init_gain, hopper_network.match_linear_step, hopper_network.hidden_sigma)
     assert dataclasses.replace(ant, game="AntBulletEnv-v0", time_input=None, sigma_init=0.04) == ant_by_id
+
+
+def test_a_recipe_s_setting_yields_to_the_command_line_s_choice_of_another_that_excludes_it(monkeypatch):
+    """A recipe whose networks pair their seeds, and a command line that asks for common seeds: the run takes the
+    command line's, where both would be refused in one line."""
+    recipe = dict(config.TRAINING_RECIPES[HOPPER], network_settings={"hidden_sigma": 0.1, "paired_seeds": True})
+    monkeypatch.setattr(config, "TRAINING_RECIPES", {HOPPER: recipe})
+    paired = training.settings.parse_settings([HOPPER, "--hidden", "64"])
+    assert paired.paired_seeds and not paired.common_seeds and paired.hidden_sigma == 0.1
+    common = training.settings.parse_settings([HOPPER, "--hidden", "64", "--common_seeds"])
+    assert common.common_seeds and not common.paired_seeds and common.hidden_sigma == 0.1
+    assert training.checks.setting_rule_refusals(common, training.settings.game_of(common)) == []
+    both = training.settings.parse_settings([HOPPER, "--hidden", "64", "--common_seeds", "--paired_seeds"])
+    assert [message for message in training.checks.setting_rule_refusals(both, training.settings.game_of(both))
+            if "pick one" in message] == [training.settings.EXCLUSIVE_SETTINGS[("common_seeds", "paired_seeds")]]
+    # A linear policy takes none of the network settings, and neither does another optimizer's network.
+    assert not training.settings.parse_settings([HOPPER]).paired_seeds
+    assert not training.settings.parse_settings([HOPPER, "--hidden", "64", "-o", "openes"]).paired_seeds
 
 
 def test_the_learning_rate_decays_to_its_limit_and_is_constant_without_a_decay():

@@ -65,7 +65,7 @@ def test_every_train_flag_is_in_the_flags_table_with_its_default():
 def test_every_recipe_is_in_the_readme_as_its_flags():
     text = section(readme(), "## train.py flags")
     for game_name in config.TRAINING_RECIPES:
-        assert "| `%s` | `%s` |" % (game_name, training.settings.recipe_flags(game_name)) in text
+        assert "| `%s` | %s |" % (game_name, training.settings.recipe_flags(game_name)) in text
 
 
 def test_the_readme_keeps_the_guide_s_sections_in_order():

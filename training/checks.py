@@ -15,8 +15,9 @@ import run_files
 from mpi import protocol
 from training import sinks
 from training.evolution import Evolution, StepScaleError, new_evolution
-from training.settings import (INVOCATION_SETTINGS, ignored_on_resume, OPTIMIZER_OPTION_SETTINGS, SETTING_DEFAULTS, Settings, UsageError,
-                               file_name, game_of, settings_from_checkpoint, value_type)
+from training.settings import (EXCLUSIVE_SETTINGS, INVOCATION_SETTINGS, ignored_on_resume, OPTIMIZER_OPTION_SETTINGS,
+                               SETTING_DEFAULTS, Settings, UsageError, file_name, game_of, settings_from_checkpoint,
+                               value_type)
 
 
 # Upper bounds on counts and sizes: far beyond any real run, low enough that nothing is built for minutes
@@ -257,14 +258,11 @@ def setting_rule_refusals(settings, game):
         (settings.learning_rate_decay not in (None, 1.0) and settings.learning_rate_limit is None,
          "--learning_rate_decay needs --learning_rate_limit, the rate where the decay stops (else it would stop at "
          "once, at the optimizer's preset or at --learning_rate)"),
-        (settings.resume and settings.fresh, "--resume and --fresh contradict each other: pick one"),
+        *((all(getattr(settings, name) for name in group), message) for group, message in EXCLUSIVE_SETTINGS.items()),
         *((getattr(settings, name) is not None and settings.update_rule not in rules,
            "--%s is an option of --update_rule %s, and this run's rule is %s: give --update_rule %s or drop --%s"
            % (name, " and ".join(rules), settings.update_rule or "the optimizer's adam", rules[-1], name))
           for name, rules in es.STEP_RULE_OPTIONS.items()),
-        (settings.common_seeds and settings.paired_seeds,
-         "--common_seeds gives every candidate the same episode seeds and --paired_seeds each mirrored pair its own: "
-         "pick one"),
         (settings.remove_alive_bonus > 0 and not walker,
          "%s pays no alive bonus (config.py knows one for pybullet's walkers only): drop --remove_alive_bonus"
          % settings.game),

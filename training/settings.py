@@ -3,6 +3,7 @@ them), and the game recipes that fill what the command line leaves out."""
 
 import argparse
 import dataclasses
+import types
 import typing
 from typing import Optional
 
@@ -323,29 +324,57 @@ def parse_settings(argv):
     return parse_command(argv)[0]
 
 
+# Settings of which a run takes one at most, each group with the line that refuses two (training/checks.py). A
+# recipe's value for one of them yields to the command line's for another.
+EXCLUSIVE_SETTINGS = types.MappingProxyType({
+    ("resume", "fresh"): "--resume and --fresh contradict each other: pick one",
+    ("common_seeds", "paired_seeds"): "--common_seeds gives every candidate the same episode seeds and --paired_seeds "
+                                      "each mirrored pair its own: pick one",
+})
+
+# The parts of a recipe that apply only to some runs: its optimizer's settings, and how that optimizer searches a
+# policy with hidden layers (config.TRAINING_RECIPES).
+RECIPE_PARTS = ("optimizer_settings", "network_settings")
+
+
 def with_recipe(settings, names_given):
     """`settings` with the game's measured training recipe (config.TRAINING_RECIPES) wherever the
-    command line gave no value; the recipe's optimizer settings only when its optimizer is the run's."""
+    command line gave no value; the recipe's optimizer settings only when its optimizer is the run's, and its
+    network settings only then and for a policy with hidden layers."""
     recipe = config.TRAINING_RECIPES.get(settings.game) if settings.recipe else None
     if recipe is None:
         return settings
-    chosen = {name: value for name, value in recipe.items() if name != "optimizer_settings"}
+    chosen = {name: value for name, value in recipe.items() if name not in RECIPE_PARTS}
     optimizer = settings.optimizer if "optimizer" in names_given else chosen.get("optimizer", settings.optimizer)
     if optimizer == chosen.get("optimizer"):
         chosen.update(recipe.get("optimizer_settings", {}))
-    return dataclasses.replace(settings, **{name: value for name, value in chosen.items() if name not in names_given})
+        if game_of(_given_first(settings, chosen, names_given)).hidden_sizes:
+            chosen.update(recipe.get("network_settings", {}))
+    return _given_first(settings, chosen, names_given)
+
+
+def _given_first(settings, chosen, names_given):
+    """`settings` with the `chosen` values of the settings the command line did not give, nor one that excludes."""
+    excluded = {name for group in EXCLUSIVE_SETTINGS if names_given.intersection(group) for name in group}
+    return dataclasses.replace(settings, **{name: value for name, value in chosen.items()
+                                            if name not in names_given and name not in excluded})
 
 
 def recipe_flags(game_name):
-    """A game's recipe as the flags that spell it out, for the README's table."""
+    """A game's recipe as the flags that spell it out, for the README's table: its settings and its optimizer's in
+    one code span, then those a policy with hidden layers takes as well."""
     recipe = dict(config.TRAINING_RECIPES[game_name])
+    network = recipe.pop("network_settings", {})
     recipe.update(recipe.pop("optimizer_settings", {}))
+    cell = "`%s`" % _flags_of(recipe)
+    return cell + ("; with hidden layers also `%s`" % _flags_of(network) if network else "")
+
+
+def _flags_of(values):
     flags = {field.name: (dict(field.metadata).get("flags") or ("--" + field.name,))[-1]
              for field in dataclasses.fields(Settings)}
-    words = []
-    for name, value in recipe.items():
-        words.append(flags[name] if value is True else "%s %s" % (flags[name], "0" if value is False else value))
-    return " ".join(words)
+    return " ".join(flags[name] if value is True else "%s %s" % (flags[name], "0" if value is False else value)
+                    for name, value in values.items())
 
 
 def settings_from_checkpoint(saved, **overrides):
