@@ -501,10 +501,12 @@ def test_a_random_start_draws_every_layers_weights_and_from_the_run_seed_alone()
 
 @pytest.mark.slow
 def test_a_random_start_keeps_one_history_for_every_layout_and_across_a_resume(tmp_path):
-    """--hidden 4 --init_gain 1 over real MPI ranks: straight, and stopped at generation 2 then resumed on another
-    layout under mpiexec, equal; started at zero, the same network plays another history; another run seed draws
-    another start."""
+    """--hidden 4 --init_gain 1 through the recipe's network settings (paired seeds, each pair's own difference) over
+    real MPI ranks: straight, and stopped at generation 2 then resumed on another layout under mpiexec, equal; started
+    at zero, the same network plays another history; another run seed draws another start."""
     hidden = HOPPER_QUICK + ["--hidden", "4", "--init_gain", "1"]
+    recipe = training.settings.parse_settings(hidden)
+    assert recipe.paired_seeds and recipe.rank_fitness is False and recipe.hidden_sigma == 0.1
     name = "bullet_hopper-h4.pepg.1.8"
     run_train(hidden + ["-n", "2", "-t", "4", "--generations", "3"], tmp_path / "straight")
     run_train(hidden + ["-n", "1", "-t", "8", "--generations", "2"], tmp_path / "resumed")
