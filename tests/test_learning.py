@@ -273,6 +273,7 @@ def test_a_recipe_s_setting_yields_to_the_command_line_s_choice_of_another_that_
     common = training.settings.parse_settings([HOPPER, "--hidden", "64", "--common_seeds"])
     assert common.common_seeds and not common.paired_seeds and common.hidden_sigma == 0.1
     assert training.checks.setting_rule_refusals(common, training.settings.game_of(common)) == []
+    assert training.settings.parse_settings([HOPPER, "--hidden", "64", "--common_seeds", "0"]).paired_seeds
     both = training.settings.parse_settings([HOPPER, "--hidden", "64", "--common_seeds", "--paired_seeds"])
     assert [message for message in training.checks.setting_rule_refusals(both, training.settings.game_of(both))
             if "pick one" in message] == [training.settings.EXCLUSIVE_SETTINGS[("common_seeds", "paired_seeds")]]

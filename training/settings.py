@@ -354,8 +354,10 @@ def with_recipe(settings, names_given):
 
 
 def _given_first(settings, chosen, names_given):
-    """`settings` with the `chosen` values of the settings the command line did not give, nor one that excludes."""
-    excluded = {name for group in EXCLUSIVE_SETTINGS if names_given.intersection(group) for name in group}
+    """`settings` with the `chosen` values of the settings the command line did not give, nor one that excludes a
+    setting the command line turned on."""
+    excluded = {name for group in EXCLUSIVE_SETTINGS if any(getattr(settings, given) for given in
+                                                            names_given.intersection(group)) for name in group}
     return dataclasses.replace(settings, **{name: value for name, value in chosen.items()
                                             if name not in names_given and name not in excluded})
 
