@@ -243,14 +243,17 @@ def _estool_games() -> tuple[Game, ...]:
 # policy's run.
 _NETWORK_START = types.MappingProxyType({"init_gain": 0.5, "match_linear_step": True})
 # How a recipe's pepg searches a policy with hidden layers (a recipe's "network_settings", which a linear policy does
-# not take): its hidden layers at a tenth of the output layer's sigma (--hidden_sigma 0.1); the two sides of a
-# mirrored pair play the same episodes (--paired_seeds) and the mean follows each pair's own difference
-# (--rank_fitness 0), since on a network's first plateau the parameters change the fitness by less than the episode
-# does. Measured on the hopper (docs/results.md): a layer of 64 2009.3 and 1977.6 at 1.5 M steps (without the last
-# two: 2079.5, and 309.9 on seed 1, which stalled), estool's 75-15 network 2255.8 and 2174.2 at 5 M (without them:
-# 2278.7 and 2252.6, at 2,000 about 1 M steps later). The linear policy is worse with them (1869.3 and 2122.3,
-# against 2169.6 and 2176.2), so it does not take them.
-_NETWORK_SEARCH = types.MappingProxyType({"hidden_sigma": 0.1, "paired_seeds": True, "rank_fitness": False})
+# not take): its hidden layers at a tenth of the output layer's sigma (--hidden_sigma 0.1). The ant's estool network
+# walks so (1518.5 at 5 M steps, seed 0; docs/results.md).
+_NETWORK_SEARCH = types.MappingProxyType({"hidden_sigma": 0.1})
+# The hopper's networks also pair their seeds: the two sides of a mirrored pair play the same episodes
+# (--paired_seeds) and the mean follows each pair's own difference (--rank_fitness 0), since on a network's first
+# plateau the parameters change the fitness by less than the episode does. Measured (docs/results.md): a layer of 64
+# 2009.3 and 1977.6 at 1.5 M steps (without the two: 2079.5, and 309.9 on seed 1, which stalled), estool's 75-15
+# network 2255.8 and 2174.2 at 5 M (without them: 2278.7 and 2252.6, and 2,000 about 1 M steps later). The linear
+# policy is worse with them (1869.3 and 2122.3, against 2169.6 and 2176.2), and the ant's estool network was flat at
+# 980-989 with them from 1.89 M to 3.81 M steps (without them: 1,003 at 3.04 M, 1518.5 at 5 M), so neither takes them.
+_HOPPER_NETWORK_SEARCH = types.MappingProxyType(dict(_NETWORK_SEARCH, paired_seeds=True, rank_fitness=False))
 
 # The ant: standing still (the alive bonus) is its local optimum, so the bonus becomes a penalty for a fall,
 # training episodes stop at 300 steps and the progress term counts 3 times, back to 1 over generations 25-62;
@@ -275,7 +278,7 @@ TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
         "optimizer_settings": types.MappingProxyType({
             "update_rule": "clipup", "learning_rate": 0.0075, "sigma_init": 0.04, "sigma_decay": 1.0,
             "weight_decay": 0.0}),
-        "network_settings": _NETWORK_SEARCH,
+        "network_settings": _HOPPER_NETWORK_SEARCH,
     }),
     "AntBulletEnv-v0": _ANT_RECIPE,
     # The named ant trains the same linear policy without estool's t/1000 input: its training episodes stop at 300
