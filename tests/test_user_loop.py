@@ -38,37 +38,40 @@ def start_and_wait_for(arguments, log_dir, line_start, launcher=()):
 
 
 @pytest.mark.slow
-def test_the_card_command_stopped_after_two_generations_leaves_a_best_file_that_replays(tmp_path):
-    completed = run_train(CARD_COMMAND + ["--generations", "2", "--eval_episodes", "4"], tmp_path, MPIRUN_ONE_RANK,
+def test_the_card_command_stopped_by_its_count_or_by_sigint_leaves_a_best_file_and_resumes_as_if_not_stopped(tmp_path):
+    """The design card's command under `mpirun -np 1`, two generations: the stop evaluates the mean it stopped with
+    and the best file replays. The same command started bare and stopped by a Ctrl-C after its first generation
+    does the same, and resumed to two generations it is that run."""
+    straight = tmp_path / "straight"
+    completed = run_train(CARD_COMMAND + ["--generations", "2", "--eval_episodes", "4"], straight, MPIRUN_ONE_RANK,
                           timeout=300)
     assert "evaluated the mean once more at the stop" in completed.stdout
-    best = load(tmp_path, RACECAR_RUN, ".best.json")
-    evaluations = rows_by_name(load(tmp_path, RACECAR_RUN, ".log.json"))
+    best = load(straight, RACECAR_RUN, ".best.json")
+    evaluations = rows_by_name(load(straight, RACECAR_RUN, ".log.json"))
     assert [(row["generation"], row["at_stop"], row["episodes"]) for row in evaluations] == [(2, True, 4)]
     assert best["generation"] == 2 and best["score"] == evaluations[0]["eval_score"]
     # The stop evaluates the mean the run stopped with: the one the current file holds.
-    assert best["params"] == load(tmp_path, RACECAR_RUN, ".json")["params"]
-    assert "episode 1: reward" in replay("bullet_racecar", tmp_path / (RACECAR_RUN + ".best.json"))
+    assert best["params"] == load(straight, RACECAR_RUN, ".json")["params"]
+    assert "episode 1: reward" in replay("bullet_racecar", straight / (RACECAR_RUN + ".best.json"))
 
-
-@pytest.mark.slow
-def test_the_card_command_stopped_by_sigint_leaves_a_best_file_and_resumes_as_if_not_stopped(tmp_path):
-    process, _ = start_and_wait_for(CARD_COMMAND + ["--eval_episodes", "4"], tmp_path, "gen    0")
+    stopped = tmp_path / "stopped"
+    process, _ = start_and_wait_for(CARD_COMMAND + ["--eval_episodes", "4"], stopped, "gen    0")
     process.send_signal(signal.SIGINT)
     stdout, stderr = process.communicate(timeout=120)
     assert process.returncode == 0, stdout + stderr
     assert "evaluated the mean once more at the stop" in stdout and "Traceback" not in stderr
-    generations = len(load(tmp_path, RACECAR_RUN, ".hist.json")["rows"])
-    best = load(tmp_path, RACECAR_RUN, ".best.json")
-    assert best["generation"] == generations
-    assert "episode 1: reward" in replay("bullet_racecar", tmp_path / (RACECAR_RUN + ".best.json"))
+    generations = len(load(stopped, RACECAR_RUN, ".hist.json")["rows"])
+    assert load(stopped, RACECAR_RUN, ".best.json")["generation"] == generations
+    assert "episode 1: reward" in replay("bullet_racecar", stopped / (RACECAR_RUN + ".best.json"))
     # The stop's evaluation is the run's record, not its state: continuing equals never stopping.
-    straight = tmp_path / "straight"
-    run_train(CARD_COMMAND + ["--eval_episodes", "4", "--generations", str(generations + 1)], straight, timeout=300)
-    run_train(CARD_COMMAND + ["--eval_episodes", "4", "--generations", str(generations + 1), "--resume"], tmp_path,
-              timeout=300)
-    assert comparable(load(tmp_path, RACECAR_RUN, ".hist.json")) == comparable(load(straight, RACECAR_RUN, ".hist.json"))
-    assert load(tmp_path, RACECAR_RUN, ".json")["params"] == load(straight, RACECAR_RUN, ".json")["params"]
+    total = max(2, generations + 1)
+    print("stopped after %d generations" % generations)  # shown by pytest -rP
+    if total > 2:  # the Ctrl-C came after a second generation had been given out: a longer straight run
+        straight = tmp_path / "longer"
+        run_train(CARD_COMMAND + ["--eval_episodes", "4", "--generations", str(total)], straight, timeout=300)
+    run_train(CARD_COMMAND + ["--eval_episodes", "4", "--generations", str(total), "--resume"], stopped, timeout=300)
+    assert comparable(load(stopped, RACECAR_RUN, ".hist.json")) == comparable(load(straight, RACECAR_RUN, ".hist.json"))
+    assert load(stopped, RACECAR_RUN, ".json")["params"] == load(straight, RACECAR_RUN, ".json")["params"]
 
 
 @pytest.mark.slow
