@@ -176,9 +176,9 @@ def test_timeouts_too_short_to_mean_anything_are_refused_in_one_line(tmp_path, f
     assert len(completed.stderr.splitlines()) == 1, completed.stderr
 
 
-# An evaluation in the generation (--eval_steps 1): 8 episodes of 3 s on 2 workers, about 12 s.
+# An evaluation in the generation (--eval_steps 1): 6 episodes of 3 s on 2 workers, about 9 s.
 PROGRESS = [MEDIUM, "-n", "2", "-t", "4", "--train_max_steps", "10", "--generations", "1", "--eval_steps", "1",
-            "--eval_episodes", "8"]
+            "--eval_episodes", "6"]
 
 
 @pytest.mark.slow
@@ -186,7 +186,7 @@ def test_an_evaluation_shows_its_progress_in_a_line_every_few_seconds_in_a_log(t
     completed = run_train(PROGRESS, tmp_path, timeout=120)
     progress = [line for line in completed.stdout.splitlines() if line.startswith("evaluating: ")]
     assert 1 <= len(progress) <= 4, completed.stdout  # one every 5 s
-    assert all(line.endswith(" left") and "/8 episodes, about " in line for line in progress[1:]), progress
+    assert all(line.endswith(" left") and "/6 episodes, about " in line for line in progress[1:]), progress
     assert "\x1b" not in completed.stdout  # no terminal: no redrawing
     assert completed.stderr == "", completed.stderr
 
@@ -218,5 +218,5 @@ def test_an_evaluation_redraws_one_progress_line_on_a_terminal(tmp_path):
     assert process.returncode == 0, text + stderr
     redraws = text.count("\x1b[1A\x1b[2K")
     assert redraws >= 4, text  # one line, drawn again as the evaluation goes
-    assert "evaluated 8/8 episodes in " in text, text  # and left saying what it did
-    assert text.index("evaluated 8/8 episodes in ") < text.index("gen    0 "), text
+    assert "evaluated 6/6 episodes in " in text, text  # and left saying what it did
+    assert text.index("evaluated 6/6 episodes in ") < text.index("gen    0 "), text

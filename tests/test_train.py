@@ -484,7 +484,7 @@ def test_ctrl_c_while_starting_ends_every_rank(tmp_path, delay_s):
     assert not processes_mentioning(str(tmp_path))
 
 
-LONG_RUN = 150  # generations: many more than pass before a background run is interrupted
+LONG_RUN = 60  # generations: many more than pass before a background run is interrupted (about 10)
 
 
 @pytest.fixture(scope="module")

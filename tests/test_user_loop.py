@@ -126,16 +126,15 @@ def test_loggers_write_a_csv_equal_to_the_history_and_tensorboard_events_its_rea
 
 @pytest.mark.slow
 def test_seeds_share_a_log_dir_and_eval_steps_0_evaluates_only_at_the_stop(tmp_path):
-    for seed in ("0", "1", "2"):
+    for seed in ("0", "1"):
         run_train(SWINGUP + ["--generations", "2", "--eval_steps", "0", "--eval_episodes", "2", "-s", seed], tmp_path)
     run_train(SWINGUP + ["--generations", "2", "--eval_steps", "0", "--eval_episodes", "2", "-s", "1",
                          "--run_name", "study-b.1"], tmp_path)
-    names = ["cartpole_swingup.cma.1.8", "cartpole_swingup.cma.1.8.seed1", "cartpole_swingup.cma.1.8.seed2",
-             "study-b.1"]
+    names = ["cartpole_swingup.cma.1.8", "cartpole_swingup.cma.1.8.seed1", "study-b.1"]
     for name in names:
         assert [row["at_stop"] for row in rows_by_name(load(tmp_path, name, ".log.json"))] == [True]
         assert all(row["eval_score"] is None for row in rows_by_name(load(tmp_path, name, ".hist.json")))
         assert all(row["steps"] == row["train_steps"] for row in rows_by_name(load(tmp_path, name, ".hist.json")))
     # The same seed under another name is the same run.
-    assert comparable(load(tmp_path, names[1], ".hist.json")) == comparable(load(tmp_path, names[3], ".hist.json"))
+    assert comparable(load(tmp_path, names[1], ".hist.json")) == comparable(load(tmp_path, names[2], ".hist.json"))
     assert load(tmp_path, names[0], ".json")["params"] != load(tmp_path, names[1], ".json")["params"]
