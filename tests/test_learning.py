@@ -263,6 +263,18 @@ def test_the_recipe_fills_what_the_command_line_does_not_give():
     assert dataclasses.replace(ant, game="AntBulletEnv-v0", time_input=None, sigma_init=0.04) == ant_by_id
 
 
+def test_the_racecar_s_recipe_is_the_card_s_cma_on_estool_s_network_from_a_random_start_over_4_episodes():
+    card = training.settings.parse_settings(["bullet_racecar", "-o", "cma", "-n", "8", "-t", "4"])
+    assert (card.optimizer, card.hidden, card.init_gain, card.num_episode) == ("cma", None, 0.5, 4)
+    assert card.run_name == "bullet_racecar.cma.4.32" and training.settings.game_of(card) is config.get_game(
+        "bullet_racecar")
+    assert training.settings.parse_settings(["bullet_racecar", "-e", "1"]).num_episode == 1
+    # Measured with CMA-ES only: another optimizer, or no recipe, trains as estool did.
+    for other in (["-o", "pepg"], ["--recipe", "0"]):
+        plain = training.settings.parse_settings(["bullet_racecar"] + other)
+        assert (plain.init_gain, plain.num_episode) == (0.0, 1), other
+
+
 def test_a_recipe_s_setting_yields_to_the_command_line_s_choice_of_another_that_excludes_it(monkeypatch):
     """A recipe whose networks pair their seeds, and a command line that asks for common seeds: the run takes the
     command line's, where both would be refused in one line."""

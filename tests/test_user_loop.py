@@ -9,8 +9,10 @@ import pytest
 
 from conftest import MPIRUN_ONE_RANK, ROOT, comparable, load, run_script, run_train, train_command
 
-CARD_COMMAND = ["bullet_racecar", "-o", "cma", "-n", "8", "-t", "4"]  # the design card's, under `mpirun`
-RACECAR_RUN = "bullet_racecar.cma.1.32"
+# The design card's command, under `mpirun`, through the racecar's recipe (-e 4, --init_gain 0.5); training episodes
+# capped at 5 of their 21 actions, so that a generation costs what one episode a candidate did.
+CARD_COMMAND = ["bullet_racecar", "-o", "cma", "-n", "8", "-t", "4", "--train_max_steps", "5"]
+RACECAR_RUN = "bullet_racecar.cma.4.32"
 SWINGUP = ["cartpole_swingup", "-n", "2", "-t", "4", "-e", "1", "--sigma_init", "0.5"]
 
 
@@ -41,7 +43,7 @@ def start_and_wait_for(arguments, log_dir, line_start, launcher=()):
 def test_the_card_command_stopped_by_its_count_or_by_sigint_leaves_a_best_file_and_resumes_as_if_not_stopped(tmp_path):
     """The design card's command under `mpirun -np 1`, two generations: the stop evaluates the mean it stopped with
     and the best file replays. The same command started bare and stopped by a Ctrl-C after its first generation
-    does the same, and resumed to two generations it is that run."""
+    does the same, and resumed to two generations on another layout of its population it is that run."""
     straight = tmp_path / "straight"
     completed = run_train(CARD_COMMAND + ["--generations", "2", "--eval_episodes", "4"], straight, MPIRUN_ONE_RANK,
                           timeout=300)
@@ -69,7 +71,9 @@ def test_the_card_command_stopped_by_its_count_or_by_sigint_leaves_a_best_file_a
     if total > 2:  # the Ctrl-C came after a second generation had been given out: a longer straight run
         straight = tmp_path / "longer"
         run_train(CARD_COMMAND + ["--eval_episodes", "4", "--generations", str(total)], straight, timeout=300)
-    run_train(CARD_COMMAND + ["--eval_episodes", "4", "--generations", str(total), "--resume"], stopped, timeout=300)
+    relaid = list(CARD_COMMAND)
+    relaid[relaid.index("-n") + 1], relaid[relaid.index("-t") + 1] = "4", "8"  # the same population on other ranks
+    run_train(relaid + ["--eval_episodes", "4", "--generations", str(total), "--resume"], stopped, timeout=300)
     assert comparable(load(stopped, RACECAR_RUN, ".hist.json")) == comparable(load(straight, RACECAR_RUN, ".hist.json"))
     assert load(stopped, RACECAR_RUN, ".json")["params"] == load(straight, RACECAR_RUN, ".json")["params"]
 
