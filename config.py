@@ -287,11 +287,12 @@ TRAINING_RECIPES: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
     # Its sigma is 0.03 (the gym id's 0.04 gave 1935.0 and 1955.9 here, 0.03 gave 1973.3 and 1968.9).
     "bullet_ant": types.MappingProxyType(dict(_ANT_RECIPE, time_input=False, optimizer_settings=types.MappingProxyType(
         dict(_ANT_RECIPE["optimizer_settings"], sigma_init=0.03)))),
-    # The racecar keeps the design card's CMA-ES and estool's 20-20 network, started at random (--init_gain 0.5: from
-    # estool's zero start the car hardly moves for its first 10-20 generations), and scores each candidate on 4
-    # episodes (-e 4): a ball 5-7 m away at a random bearing moves one episode's score by more than a candidate's
-    # parameters do. 50 generations, seeds 0 and 1: best evaluations -19.29 and -20.06 (by generation 19); on one
-    # episode the random start's best was -22.6 and the zero start's -28.7 (docs/results.md).
+    # The racecar keeps the design card's CMA-ES and estool's 20-20 network, started at random (--init_gain 0.5;
+    # from estool's zero start the evaluation at generation 9 is -100.8, about random driving's -110), and scores
+    # each candidate on 4 episodes (-e 4): a ball 5-7 m away at a random bearing moves one episode's score by more
+    # than a candidate's parameters do. 50 generations, seeds 0 and 1: best evaluations -19.29 and -20.06 (the
+    # latter by generation 19); on one episode the random start's best was -22.6, the zero start's -28.7
+    # (docs/results.md).
     "bullet_racecar": types.MappingProxyType({
         "optimizer": "cma",
         "optimizer_settings": types.MappingProxyType({"init_gain": 0.5, "num_episode": 4}),
