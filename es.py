@@ -45,6 +45,7 @@ import copy
 import dataclasses
 import math
 import operator
+import sys
 import types
 import typing
 import warnings
@@ -534,6 +535,22 @@ class _GeneratorNormal:
         return self.generator.standard_normal((rows, cols))
 
 
+def _import_pycma():
+    """pycma, imported without the matplotlib it loads at import for its plots, which no optimizer here draws:
+    about 0.7 s of CPU on every rank that starts CMA-ES. In a process that has matplotlib already, as it is."""
+    if "cma" in sys.modules or "matplotlib" in sys.modules:
+        import cma
+        return cma
+    sys.modules["matplotlib"] = None  # pycma's `from matplotlib import pyplot` raises ImportError, which it expects
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # its note that plotting is unavailable
+            import cma
+    finally:
+        del sys.modules["matplotlib"]
+    return cma
+
+
 class CMAES(EvolutionStrategy):
     """CMA-ES through pycma (``cma`` package), maximising fitness.
 
@@ -546,7 +563,7 @@ class CMAES(EvolutionStrategy):
 
     def __init__(self, num_params, sigma_init=0.10, popsize=256, weight_decay=0.01, seed=None,
                  x0=None, diagonal=None, forget_best=False, cma_options=None):
-        import cma  # imported here so the other optimizers work without pycma
+        cma = _import_pycma()  # imported here so the other optimizers work without pycma
 
         super().__init__(num_params, popsize, seed, weight_decay, forget_best, x0)
         self.sigma_init = _require_real("sigma_init", sigma_init, low=0.0, low_open=True)

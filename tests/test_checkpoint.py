@@ -231,7 +231,7 @@ def kill_when(process, moment):
     process.wait(timeout=30)
 
 
-# Kills of the kill loop: half at random moments, half aimed at a save. 8 keep the test run short; the figures in
+# Kills of the kill loop: half at random moments, half aimed at a save. 6 keep the test run short; the figures in
 # docs/results.md come from TRAIN_TEST_KILLS=20.
 KILLS = int(os.environ.get("TRAIN_TEST_KILLS", "6"))
 

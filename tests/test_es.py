@@ -4,6 +4,8 @@ bad fitness, rebuilds candidates by index, moves with set_mu and decays weights.
 import json
 import os
 import pickle
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -11,6 +13,7 @@ import pytest
 
 import es
 import plain_state
+from conftest import ROOT
 import run_files
 
 OPTIMUM = 3.0
@@ -522,3 +525,13 @@ def test_step_scale_lengthens_every_step_length_setting_given_or_preset_and_noth
     if name == "pepg":  # a rate given, not preset, is lengthened too
         given = es.make_optimizer(name, 6, 8, step_scale=2.5, learning_rate=0.04)
         assert (given.learning_rate, given.sigma_limit) == (pytest.approx(0.1), pytest.approx(0.05))
+
+
+def test_cma_es_starts_without_loading_matplotlib_and_leaves_it_importable():
+    """pycma loads matplotlib's pyplot at import for plots the optimizer never draws (about 0.7 s a rank): es imports
+    it without, and a later import of matplotlib in the same process works as ever."""
+    script = ("import sys, warnings; warnings.simplefilter('error'); import es; es.CMAES(4, popsize=6).ask(); "
+              "print('matplotlib' in sys.modules); import matplotlib.pyplot; print('matplotlib.pyplot' in sys.modules)")
+    completed = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert completed.returncode == 0, completed.stderr
+    assert completed.stdout.split() == ["False", "True"], completed.stdout + completed.stderr
