@@ -537,7 +537,7 @@ class _GeneratorNormal:
 
 def _import_pycma():
     """pycma, imported without the matplotlib it loads at import for its plots, which no optimizer here draws:
-    about 0.7 s of CPU on every rank that starts CMA-ES. In a process that has matplotlib already, as it is."""
+    about 1 s on every rank that starts CMA-ES (docs/results.md). In a process that has matplotlib already, as it is."""
     if "cma" in sys.modules or "matplotlib" in sys.modules:
         import cma
         return cma

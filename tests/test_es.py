@@ -528,7 +528,7 @@ def test_step_scale_lengthens_every_step_length_setting_given_or_preset_and_noth
 
 
 def test_cma_es_starts_without_loading_matplotlib_and_leaves_it_importable():
-    """pycma loads matplotlib's pyplot at import for plots the optimizer never draws (about 0.7 s a rank): es imports
+    """pycma loads matplotlib's pyplot at import for plots the optimizer never draws (about 1 s a rank): es imports
     it without, and a later import of matplotlib in the same process works as ever."""
     script = ("import sys, warnings; warnings.simplefilter('error'); import es; es.CMAES(4, popsize=6).ask(); "
               "print('matplotlib' in sys.modules); import matplotlib.pyplot; print('matplotlib.pyplot' in sys.modules)")
