@@ -256,12 +256,12 @@ _NETWORK_SEARCH = types.MappingProxyType({"hidden_sigma": 0.1})
 _HOPPER_NETWORK_SEARCH = types.MappingProxyType(dict(_NETWORK_SEARCH, paired_seeds=True, rank_fitness=False))
 
 # The ant: standing still (the alive bonus) is its local optimum, so the bonus becomes a penalty for a fall,
-# training episodes stop at 300 steps and the progress term counts 3 times, back to 1 over generations 25-62;
-# measured at population 128 (`-n 2 -t 64`).
+# training episodes stop at 300 steps and the progress term counts 3 times, back to 1 over generations 25-62 of
+# population 128 (`-n 2 -t 64`, where it was measured): at population 32 that is generations 100-248.
 _ANT_RECIPE = types.MappingProxyType({
     "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, "fall_penalty": 200.0,
     "train_max_steps": 300, "progress_weight": 3.0, "progress_weight_final": 1.0, "progress_anneal_start": 25,
-    "progress_anneal_end": 62, **_NETWORK_START,
+    "progress_anneal_end": 62, "progress_anneal_population": 128, **_NETWORK_START,
     "optimizer_settings": types.MappingProxyType({
         "update_rule": "clipup", "learning_rate": 0.03, "sigma_init": 0.04, "sigma_decay": 1.0,
         "weight_decay": 0.0}),

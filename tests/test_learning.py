@@ -121,6 +121,37 @@ def test_the_progress_weight_moves_linearly_between_the_anneal_generations():
     assert training.evolution.training_progress_weight(constant, 99) == 3.0
 
 
+def test_the_ants_schedule_spans_the_same_candidates_at_every_population():
+    """The ants' recipe counts its generations 25-62 at population 128 (--progress_anneal_population): there its
+    weights are the very floats of generations 25-62 counted as they come; at population 32 the same weights come
+    4 times later, generations 100-248, whatever the layout."""
+    def weights(layout, generations):
+        settings = training.settings.parse_settings(["bullet_ant"] + layout)
+        assert settings.progress_anneal_population == 128
+        return [training.evolution.training_progress_weight(settings, generation) for generation in generations]
+
+    def as_counted(generation, start, end):  # the schedule in the generations of the run's own population
+        return 1.0 if generation >= end else 0.0 if generation <= start else (generation - start) / (end - start)
+
+    at_128 = weights(["-n", "2", "-t", "64"], range(80))
+    assert at_128 == [3.0 + as_counted(generation, 25, 62) * (1.0 - 3.0) for generation in range(80)]
+    assert at_128[25] == 3.0 and 1.0 < at_128[40] < 3.0 and at_128[62] == 1.0
+    assert weights(["-n", "2", "-t", "16"], range(0, 320, 4)) == at_128 == weights(["-n", "8", "-t", "4"], range(0, 320, 4))
+    at_32 = weights(["-n", "2", "-t", "16"], range(320))
+    assert at_32 == [3.0 + as_counted(generation, 100, 248) * (1.0 - 3.0) for generation in range(320)]
+
+
+def test_generations_given_on_the_command_line_count_the_run_s_own_population():
+    recipe = training.settings.parse_settings(["bullet_ant", "-n", "2", "-t", "16"])
+    given = training.settings.parse_settings(["bullet_ant", "-n", "2", "-t", "16", "--progress_anneal_end", "62"])
+    assert given.progress_anneal_population is None and given.progress_anneal_start == 25
+    assert training.evolution.training_progress_weight(recipe, 62) == 3.0
+    assert training.evolution.training_progress_weight(given, 62) == 1.0
+    assert training.settings.parse_settings(["bullet_ant", "--progress_anneal_end", "9", "--progress_anneal_population",
+                                             "64"]).progress_anneal_population == 64
+    assert training.settings.parse_settings(["bullet_ant", "--recipe", "0"]).progress_anneal_population is None
+
+
 def test_the_training_cap_moves_on_the_shaping_schedule_and_caps_the_episodes():
     settings = training.settings.parse_settings(HOPPER_QUICK + ["-t", "2", "--train_max_steps", "4", "--train_max_steps_final", "12",
                                                     "--progress_anneal_start", "10", "--progress_anneal_end", "20"])
@@ -619,6 +650,28 @@ def test_hidden_sigma_and_a_matched_step_keep_one_history_for_every_layout_and_a
     assert straight == hopper_history(tmp_path / "resumed", name) and len(straight) == 3
     assert straight != hopper_history(tmp_path / "one_sigma", name)
     assert load(tmp_path / "straight", name, ".json")["params"] == load(tmp_path / "resumed", name, ".json")["params"]
+
+
+@pytest.mark.slow
+def test_a_schedule_counted_at_another_population_keeps_one_history_for_every_layout_and_across_a_resume(tmp_path):
+    """The progress weight moved from 3 to 1 over generations 1-3 of population 16 (--progress_anneal_population),
+    which at population 8 are generations 2-6, over real MPI ranks: straight, and stopped at generation 3 then
+    resumed on another layout under mpiexec, equal; counted at the run's own population, another history."""
+    schedule = HOPPER_QUICK + ["--progress_weight", "3", "--progress_weight_final", "1", "--progress_anneal_start",
+                               "1", "--progress_anneal_end", "3"]
+    run_train(schedule + ["--progress_anneal_population", "16", "-n", "2", "-t", "4", "--generations", "5"],
+              tmp_path / "straight")
+    run_train(schedule + ["--progress_anneal_population", "16", "-n", "1", "-t", "8", "--generations", "3"],
+              tmp_path / "resumed")
+    run_train(schedule + ["--progress_anneal_population", "16", "-n", "4", "-t", "2", "--generations", "5",
+                          "--resume"], tmp_path / "resumed", MPIRUN + ("-n", "3"))
+    run_train(schedule + ["-n", "2", "-t", "4", "--generations", "5"], tmp_path / "own_population")
+    straight = hopper_history(tmp_path / "straight")
+    assert straight == hopper_history(tmp_path / "resumed") and len(straight) == 5
+    own = hopper_history(tmp_path / "own_population")
+    assert straight[:2] == own[:2] and straight != own  # the weights part at generation 2
+    assert load(tmp_path / "straight", HOPPER_RUN, ".json")["params"] == \
+        load(tmp_path / "resumed", HOPPER_RUN, ".json")["params"]
 
 
 @pytest.mark.slow

@@ -210,6 +210,8 @@ ALLOWED = {
     "target": Allowed(None, None, "a finite score"),
     "seed_start": Allowed(0, 2**63 - 1, "from 0 to 2**63 - 1"),
     **{name: Allowed(1, COUNT_LIMITS["steps"], "at least 1 step") for name in ("train_max_steps", "train_max_steps_final")},
+    "progress_anneal_population": Allowed(1, COUNT_LIMITS["num_worker"] * COUNT_LIMITS["num_worker_trial"],
+                                          "a population of at least 1"),
     "fall_penalty": Allowed(-SHAPING_LIMIT, SHAPING_LIMIT, "a finite number from -%g to %g" % (SHAPING_LIMIT, SHAPING_LIMIT)),
     **{name: Allowed(0, PROGRESS_WEIGHT_MAX, "from 0 to %g" % PROGRESS_WEIGHT_MAX)
        for name in ("progress_weight", "progress_weight_final")},

@@ -241,9 +241,15 @@ def new_evolution(settings, game):
 
 def shaping_schedule_fraction(settings, generation):
     """How far the shaping's schedule has moved at `generation`: 0 up to --progress_anneal_start, 1 from
-    --progress_anneal_end, linear between; a function of the generation only, so every rank and layout agree."""
-    start, end = settings.progress_anneal_start, settings.progress_anneal_end
-    return 1.0 if generation >= end else 0.0 if generation <= start else (generation - start) / (end - start)
+    --progress_anneal_end, linear between, in generations of --progress_anneal_population; a function of the
+    generation and the population only, so every rank and layout agree.
+
+    The schedule counts candidates, generation x population, against start and end x the reference population:
+    whole numbers, so at the reference population the fraction is the same float as the generations' own."""
+    reference = settings.progress_anneal_population or settings.popsize
+    candidates = generation * settings.popsize
+    start, end = settings.progress_anneal_start * reference, settings.progress_anneal_end * reference
+    return 1.0 if candidates >= end else 0.0 if candidates <= start else (candidates - start) / (end - start)
 
 
 def on_shaping_schedule(settings, generation, value, final_value):

@@ -112,6 +112,10 @@ class Settings:
                 "--progress_weight_final, --train_max_steps to --train_max_steps_final"})
     progress_anneal_end: int = dataclasses.field(default=0, metadata={
         "help": "the generation from which --progress_weight_final and --train_max_steps_final hold"})
+    progress_anneal_population: Optional[int] = dataclasses.field(default=None, metadata={
+        "help": "the population whose generations --progress_anneal_start and --progress_anneal_end count: at "
+                "population n x t they stretch by this over n x t, so the schedule spans the same number of "
+                "candidates (about the same training steps) at every population; the run's own if unset"})
     update_rule: Optional[str] = dataclasses.field(default=None, metadata={
         "choices": tuple(es.UPDATE_RULES), "help": "how pepg and openes move the mean: adam (default), sgd, clipup"})
     learning_rate: Optional[float] = dataclasses.field(default=None, metadata={
@@ -332,6 +336,10 @@ EXCLUSIVE_SETTINGS = types.MappingProxyType({
                                       "each mirrored pair its own: pick one",
 })
 
+# A recipe's setting that is the unit of others: it yields to the command line's value for any of them, so that
+# generations given on the command line count the run's own population.
+RECIPE_UNITS = types.MappingProxyType({"progress_anneal_population": ("progress_anneal_start", "progress_anneal_end")})
+
 # The parts of a recipe that apply only to some runs: its optimizer's settings, and how that optimizer searches a
 # policy with hidden layers (config.TRAINING_RECIPES).
 RECIPE_PARTS = ("optimizer_settings", "network_settings")
@@ -355,9 +363,10 @@ def with_recipe(settings, names_given):
 
 def _given_first(settings, chosen, names_given):
     """`settings` with the `chosen` values of the settings the command line did not give, nor one that excludes a
-    setting the command line turned on."""
+    setting the command line turned on, nor the unit of a setting it gave."""
     excluded = {name for group in EXCLUSIVE_SETTINGS if any(getattr(settings, given) for given in
                                                             names_given.intersection(group)) for name in group}
+    excluded.update(unit for unit, counted in RECIPE_UNITS.items() if names_given.intersection(counted))
     return dataclasses.replace(settings, **{name: value for name, value in chosen.items()
                                             if name not in names_given and name not in excluded})
 
