@@ -257,7 +257,8 @@ _HOPPER_NETWORK_SEARCH = types.MappingProxyType(dict(_NETWORK_SEARCH, paired_see
 
 # The ant: standing still (the alive bonus) is its local optimum, so the bonus becomes a penalty for a fall,
 # training episodes stop at 300 steps and the progress term counts 3 times, back to 1 over generations 25-62 of
-# population 128 (`-n 2 -t 64`, where it was measured): at population 32 that is generations 100-248.
+# population 128 (`-n 2 -t 64`, where it was measured): at population 32 that is generations 100-248, the same
+# candidates, and `-n 2 -t 16` reaches 2037.3 and 2041.9 at 5 M steps (counted in its own generations, 1566.4).
 _ANT_RECIPE = types.MappingProxyType({
     "optimizer": "pepg", "hidden": "0", "obs_norm": True, "remove_alive_bonus": 1.0, "fall_penalty": 200.0,
     "train_max_steps": 300, "progress_weight": 3.0, "progress_weight_final": 1.0, "progress_anneal_start": 25,
