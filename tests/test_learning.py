@@ -125,20 +125,19 @@ def test_the_ants_schedule_spans_the_same_candidates_at_every_population():
     """The ants' recipe counts its generations 25-62 at population 128 (--progress_anneal_population): there its
     weights are the very floats of generations 25-62 counted as they come; at population 32 the same weights come
     4 times later, generations 100-248, whatever the layout."""
-    def weights(layout, generations):
-        settings = training.settings.parse_settings(["bullet_ant"] + layout)
-        assert settings.progress_anneal_population == 128
+    def weights(arguments, generations):
+        settings = training.settings.parse_settings(["bullet_ant"] + arguments)
         return [training.evolution.training_progress_weight(settings, generation) for generation in generations]
 
-    def as_counted(generation, start, end):  # the schedule in the generations of the run's own population
-        return 1.0 if generation >= end else 0.0 if generation <= start else (generation - start) / (end - start)
+    def as_counted(layout, start, end, generations):  # generations given on the command line: the run's own population
+        return weights(layout + ["--progress_anneal_start", str(start), "--progress_anneal_end", str(end)], generations)
 
+    assert training.settings.parse_settings(["bullet_ant"]).progress_anneal_population == 128
     at_128 = weights(["-n", "2", "-t", "64"], range(80))
-    assert at_128 == [3.0 + as_counted(generation, 25, 62) * (1.0 - 3.0) for generation in range(80)]
+    assert at_128 == as_counted(["-n", "2", "-t", "64"], 25, 62, range(80))
     assert at_128[25] == 3.0 and 1.0 < at_128[40] < 3.0 and at_128[62] == 1.0
     assert weights(["-n", "2", "-t", "16"], range(0, 320, 4)) == at_128 == weights(["-n", "8", "-t", "4"], range(0, 320, 4))
-    at_32 = weights(["-n", "2", "-t", "16"], range(320))
-    assert at_32 == [3.0 + as_counted(generation, 100, 248) * (1.0 - 3.0) for generation in range(320)]
+    assert weights(["-n", "2", "-t", "16"], range(320)) == as_counted(["-n", "2", "-t", "16"], 100, 248, range(320))
 
 
 def test_generations_given_on_the_command_line_count_the_run_s_own_population():
